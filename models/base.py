@@ -1,0 +1,288 @@
+"""The one interface through which ``tk_casadi`` sees a plant.
+
+A plant is a controlled dynamical system sampled every ``dt`` seconds. ``tk_casadi``
+knows plants only through the attributes and methods of :class:`Plant`; it never
+imports a concrete plant module. Hand-derived plants additionally subclass
+:class:`SymbolicPlant`, which supplies a pure continuous-time ``dynamics(x, u)``
+written with CasADi operations only, so the same code returns numbers or builds
+SX/MX graphs.
+
+Conventions (used everywhere in the project)
+--------------------------------------------
+* argument order is always ``(x, u)`` -- state first, then action;
+* a state is a 1-D array of length ``state_dim``; an action of length ``action_dim``;
+* actions outside ``[action_low, action_high]`` are clipped by :meth:`Plant.step`
+  (documented, not an error); NaN or infinite actions raise :class:`PlantInputError`;
+* angles listed in ``angle_indices`` are wrapped to ``(-pi, pi]`` only where a plant says
+  so; models and policies see them as ``(sin, cos)`` pairs (PILCO's ``gTrig`` order:
+  the pairs are appended after the raw state in the order of ``angle_indices``).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+__all__ = [
+    "Plant",
+    "PlantInputError",
+    "SaturatingReward",
+    "SymbolicPlant",
+    "augment_angles",
+    "rk4_step",
+]
+
+
+class PlantInputError(ValueError):
+    """A state or action given to a plant is malformed (wrong shape, NaN, infinite)."""
+
+
+def augment_angles(x: np.ndarray, angle_indices: tuple[int, ...]) -> np.ndarray:
+    """Append ``(sin x_i, cos x_i)`` for each ``i`` in ``angle_indices`` (PILCO order).
+
+    Parameters
+    ----------
+    x : (D,) or (N, D) array
+    angle_indices : indices of angle dimensions
+
+    Returns
+    -------
+    (D + 2A,) or (N, D + 2A) array
+    """
+    x = np.asarray(x, dtype=float)
+    idx = list(angle_indices)
+    if not idx:
+        return x.copy()
+    ang = x[..., idx]
+    pairs = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(*x.shape[:-1], 2 * len(idx))
+    return np.concatenate([x, pairs], axis=-1)
+
+
+@dataclass(frozen=True)
+class SaturatingReward:
+    """Saturating reward ``r(x) = exp(-d^2 / (2 width^2))`` (paper eq. 10).
+
+    The distance is ``d^2 = (phi(x) - phi(x*))^T C^T C (phi(x) - phi(x*))`` where ``phi``
+    is :func:`augment_angles` with the plant's angle indices and ``x*`` the target
+    state. In PILCO's ``lossSat`` convention this is ``exp(-(z - z*)^T W (z - z*) / 2)``
+    with ``W = C^T C / width^2`` on the augmented state ``z = phi(x)``.
+
+    Attributes
+    ----------
+    C : (k, D + 2A) array
+        Linear map from the augmented state error to the physical distance vector.
+    width : float
+        Width ``w`` of the saturating reward (same unit as ``d``).
+    """
+
+    C: np.ndarray
+    width: float
+
+    def __post_init__(self) -> None:
+        C = np.atleast_2d(np.asarray(self.C, dtype=float))
+        if not np.all(np.isfinite(C)):
+            raise ValueError("SaturatingReward.C must be finite")
+        if not (np.isfinite(self.width) and self.width > 0):
+            raise ValueError(f"SaturatingReward.width must be positive, got {self.width!r}")
+        object.__setattr__(self, "C", C)
+
+    @property
+    def W(self) -> np.ndarray:
+        """``C^T C / width^2`` on the augmented state, shape (D + 2A, D + 2A)."""
+        return self.C.T @ self.C / self.width**2
+
+
+class Plant(abc.ABC):
+    """Base class of every plant.
+
+    Subclasses set the attributes below in ``__init__`` and implement
+    :meth:`_advance` (one control step from the current internal state).
+
+    Attributes
+    ----------
+    name : str
+    state_names, action_names : tuple of str
+    action_low, action_high : (F,) arrays, the action bounds
+    dt : float, control period in seconds
+    episode_steps : int, default number of control steps in one episode
+    angle_indices : tuple of int, state dimensions that are angles
+    initial_mean : (D,) array, mean of the initial-state distribution
+    initial_cov : (D, D) array, covariance of the initial-state distribution
+    target : (D,) array, the target state (only the dimensions the reward uses matter)
+    reward_spec : SaturatingReward
+    params : the frozen dataclass of physical parameters the plant was built from
+    """
+
+    name: str
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    action_low: np.ndarray
+    action_high: np.ndarray
+    dt: float
+    episode_steps: int
+    angle_indices: tuple[int, ...]
+    initial_mean: np.ndarray
+    initial_cov: np.ndarray
+    target: np.ndarray
+    reward_spec: SaturatingReward
+    params: object
+
+    _state: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    # ------------------------------------------------------------- simulation
+    @property
+    def state(self) -> np.ndarray:
+        """The current state (a copy); raises if :meth:`reset` was never called."""
+        if self._state is None:
+            raise RuntimeError(f"{self.name}: call reset(rng) before reading the state")
+        return self._state.copy()
+
+    def sample_initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw ``x0 ~ N(initial_mean, initial_cov)``."""
+        return rng.multivariate_normal(self.initial_mean, self.initial_cov)
+
+    def reset(self, rng: np.random.Generator, x0: np.ndarray | None = None) -> np.ndarray:
+        """Start an episode from ``x0`` or from a draw of the initial distribution."""
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("reset needs a numpy.random.Generator (no global random state)")
+        x = self.sample_initial_state(rng) if x0 is None else self.check_state(x0)
+        self._state = self._set_state(x)
+        return self.state
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply action ``u`` for one control period ``dt``; return the next state.
+
+        Out-of-range actions are clipped to ``[action_low, action_high]``; NaN or
+        infinite actions raise :class:`PlantInputError`.
+        """
+        if self._state is None:
+            raise RuntimeError(f"{self.name}: call reset(rng) before step(u)")
+        u = self.clip_action(u)
+        x_next = np.asarray(self._advance(self._state, u), dtype=float).reshape(-1)
+        if not np.all(np.isfinite(x_next)):
+            raise FloatingPointError(
+                f"{self.name}: the state became non-finite after action {u}; "
+                f"previous state {self._state}"
+            )
+        self._state = x_next
+        return self.state
+
+    def check_state(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (self.state_dim,):
+            raise PlantInputError(
+                f"{self.name}: state must have {self.state_dim} entries "
+                f"{self.state_names}, got shape {np.shape(x)}"
+            )
+        bad = np.flatnonzero(~np.isfinite(x))
+        if bad.size:
+            names = [self.state_names[i] for i in bad]
+            raise PlantInputError(f"{self.name}: non-finite state entries {names}: {x}")
+        return x
+
+    def clip_action(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (self.action_dim,):
+            raise PlantInputError(
+                f"{self.name}: action must have {self.action_dim} entries "
+                f"{self.action_names}, got shape {np.shape(u)}"
+            )
+        bad = np.flatnonzero(~np.isfinite(u))
+        if bad.size:
+            names = [self.action_names[i] for i in bad]
+            raise PlantInputError(f"{self.name}: non-finite action entries {names}: {u}")
+        return np.clip(u, self.action_low, self.action_high)
+
+    # ------------------------------------------------------------------ reward
+    def distance(self, x: np.ndarray) -> float:
+        """The physical distance ``d`` of state ``x`` to the target (paper eq. 10)."""
+        z = augment_angles(np.asarray(x, dtype=float), self.angle_indices)
+        zt = augment_angles(self.target, self.angle_indices)
+        return float(np.linalg.norm(self.reward_spec.C @ (z - zt)))
+
+    def reward(self, x: np.ndarray) -> float:
+        """``exp(-d^2 / (2 w^2))`` in [0, 1]."""
+        d = self.distance(x)
+        return float(np.exp(-0.5 * d**2 / self.reward_spec.width**2))
+
+    # ------------------------------------------------------- subclass hooks
+    def _set_state(self, x: np.ndarray) -> np.ndarray:
+        """Put the simulator in state ``x``; return the state actually set."""
+        return x.copy()
+
+    @abc.abstractmethod
+    def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Advance one control period from state ``x`` with (clipped) action ``u``."""
+
+
+def rk4_step(f: ca.Function, x, u, h: float, substeps: int = 1):
+    """Classical fourth-order Runge-Kutta for ``dx/dt = f(x, u)`` over ``substeps * h``.
+
+    Works on numbers and on CasADi symbols alike (``u`` held constant).
+    """
+    for _ in range(substeps):
+        k1 = f(x, u)
+        k2 = f(x + h / 2 * k1, u)
+        k3 = f(x + h / 2 * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+class SymbolicPlant(Plant):
+    """A plant with hand-derived continuous-time dynamics.
+
+    Subclasses implement :meth:`dynamics` with CasADi operations only and set
+    ``substeps`` (RK4 steps per control period). :attr:`step_function` is the
+    discrete map ``x_{t+1} = F(x_t, u_t)`` as a ``casadi.Function``.
+    """
+
+    substeps: int = 10
+
+    @abc.abstractmethod
+    def dynamics(self, x, u):
+        """Continuous-time ``dx/dt`` (CasADi expression or DM) at state ``x``, action ``u``."""
+
+    def _discrete(self, x, u):
+        """Hook for subclasses with contact or other non-smooth post-processing."""
+        f = self.dynamics_function
+        return rk4_step(f, x, u, self.dt / self.substeps, self.substeps)
+
+    @property
+    def dynamics_function(self) -> ca.Function:
+        """``dynamics`` as a ``casadi.Function`` ``(x, u) -> xdot`` (built once)."""
+        fn = self.__dict__.get("_dyn_fn")
+        if fn is None:
+            x = ca.SX.sym("x", self.state_dim)
+            u = ca.SX.sym("u", self.action_dim)
+            fn = ca.Function(f"{self.name}_dynamics", [x, u], [self.dynamics(x, u)],
+                             ["x", "u"], ["xdot"])
+            self.__dict__["_dyn_fn"] = fn
+        return fn
+
+    @property
+    def step_function(self) -> ca.Function:
+        """One control period as a ``casadi.Function`` ``(x, u) -> x_next`` (built once)."""
+        fn = self.__dict__.get("_step_fn")
+        if fn is None:
+            x = ca.SX.sym("x", self.state_dim)
+            u = ca.SX.sym("u", self.action_dim)
+            fn = ca.Function(f"{self.name}_step", [x, u], [self._discrete(x, u)],
+                             ["x", "u"], ["x_next"])
+            self.__dict__["_step_fn"] = fn
+        return fn
+
+    def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.asarray(self.step_function(x, u)).reshape(-1)
