@@ -1,0 +1,155 @@
+"""SE-ARD kernel and the GP posterior weights, in NumPy (data-only precomputation).
+
+Hyper-parameters follow MATLAB PILCO's ``gpmodel.hyp`` layout: for output ``a`` the column
+``log_hyp[:, a]`` holds ``log l_1 .. log l_D, log alpha, log sigma_noise`` (shape (D+2, E)).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError, check_finite
+
+__all__ = ["Posterior", "check_training_data", "posterior", "se_ard"]
+
+
+def check_training_data(inputs, targets, log_hyp=None, min_points: int = 1):
+    """Validate and convert GP training data.
+
+    Parameters
+    ----------
+    inputs : (n, D) array_like
+    targets : (n, E) array_like (a 1-D array is read as E = 1)
+    log_hyp : (D+2, E) array_like, optional
+    min_points : int, the smallest acceptable ``n``
+
+    Returns
+    -------
+    inputs (n, D), targets (n, E), log_hyp (D+2, E) or None, as float arrays.
+    """
+    X = np.asarray(inputs, dtype=float)
+    Y = np.asarray(targets, dtype=float)
+    if X.ndim != 2:
+        raise DataError(f"inputs must be an (n, D) matrix, got shape {X.shape}")
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    if Y.ndim != 2:
+        raise DataError(f"targets must be an (n, E) matrix, got shape {Y.shape}")
+    if X.shape[0] != Y.shape[0]:
+        raise DataError(
+            f"inputs and targets disagree on the number of points: {X.shape[0]} vs {Y.shape[0]}"
+        )
+    if X.shape[0] < min_points:
+        raise DataError(f"need at least {min_points} training points, got {X.shape[0]}")
+    check_finite("inputs", X)
+    check_finite("targets", Y)
+    H = None
+    if log_hyp is not None:
+        H = np.asarray(log_hyp, dtype=float)
+        if H.ndim == 1 and Y.shape[1] == 1:
+            H = H[:, None]
+        if H.shape != (X.shape[1] + 2, Y.shape[1]):
+            raise DataError(
+                f"log_hyp must have shape (D+2, E) = {(X.shape[1] + 2, Y.shape[1])}, got {H.shape}"
+            )
+        check_finite("log_hyp", H)
+    return X, Y, H
+
+
+def se_ard(X1: np.ndarray, X2: np.ndarray, log_hyp_a: np.ndarray) -> np.ndarray:
+    """SE-ARD kernel matrix ``alpha^2 exp(-1/2 (x-x')^T Lambda^-1 (x-x'))`` (no noise).
+
+    Parameters
+    ----------
+    X1 : (n1, D), X2 : (n2, D)
+    log_hyp_a : (D+2,) one column of ``log_hyp``
+
+    Returns
+    -------
+    (n1, n2) array
+    """
+    D = X1.shape[1]
+    iell = np.exp(-log_hyp_a[:D])
+    A, B = X1 * iell, X2 * iell
+    sq = (A**2).sum(1)[:, None] + (B**2).sum(1)[None, :] - 2.0 * A @ B.T
+    return np.exp(2.0 * log_hyp_a[D] - 0.5 * np.maximum(sq, 0.0))
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """Data-only quantities of a GP with fixed hyper-parameters.
+
+    Attributes
+    ----------
+    beta : (n, E) array, ``(K_a + sigma_a^2 I)^-1 y_a`` per output
+    iK : (E, n, n) array, ``(K_a + sigma_a^2 I)^-1``
+    chol : (E, n, n) array, lower Cholesky factors of ``K_a + (sigma_a^2 + jitter_a) I``
+    jitter : (E,) array, jitter that had to be added to each diagonal (0 when none)
+    """
+
+    beta: np.ndarray
+    iK: np.ndarray
+    chol: np.ndarray
+    jitter: np.ndarray
+
+
+def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2) -> Posterior:
+    """Factorise ``K_a + sigma_a^2 I`` for every output, escalating jitter if needed.
+
+    If a Cholesky factorisation fails (near-duplicate inputs with tiny noise), jitter
+    ``j = 1e-10, 1e-9, ...`` times the mean diagonal is added until it succeeds, and a
+    :class:`~tk_casadi.errors.JitterWarning` reports the amount. Past
+    ``max_relative_jitter`` a :class:`~tk_casadi.errors.NotPositiveDefiniteError` is raised.
+
+    Parameters
+    ----------
+    inputs : (n, D), targets : (n, E), log_hyp : (D+2, E)
+
+    Returns
+    -------
+    Posterior
+    """
+    X, Y, H = check_training_data(inputs, targets, log_hyp)
+    n, D = X.shape
+    E = Y.shape[1]
+    beta = np.empty((n, E))
+    iK = np.empty((E, n, n))
+    chol = np.empty((E, n, n))
+    jitter = np.zeros(E)
+    eye = np.eye(n)
+    for a in range(E):
+        K = se_ard(X, X, H[:, a]) + np.exp(2.0 * H[D + 1, a]) * eye
+        scale = float(np.mean(np.diag(K)))
+        extra = 0.0
+        rel = 1e-10
+        while True:
+            try:
+                L = scipy.linalg.cholesky(K + extra * eye, lower=True, check_finite=False)
+                break
+            except np.linalg.LinAlgError:
+                if rel > max_relative_jitter:
+                    raise NotPositiveDefiniteError(
+                        f"kernel matrix of output {a} is not positive definite even with "
+                        f"jitter {extra:.3g} ({max_relative_jitter:g} of its mean diagonal); "
+                        "check for duplicate inputs or a vanishing noise level "
+                        f"(log sigma_noise = {H[D + 1, a]:.3g})"
+                    ) from None
+                extra = rel * scale
+                rel *= 10.0
+        if extra > 0.0:
+            warnings.warn(
+                f"output {a}: added jitter {extra:.3g} to the kernel diagonal "
+                f"(noise variance {np.exp(2.0 * H[D + 1, a]):.3g}) to make it positive definite",
+                JitterWarning,
+                stacklevel=2,
+            )
+        jitter[a] = extra
+        chol[a] = L
+        iK[a] = scipy.linalg.cho_solve((L, True), eye, check_finite=False)
+        iK[a] = 0.5 * (iK[a] + iK[a].T)
+        beta[:, a] = scipy.linalg.cho_solve((L, True), Y[:, a], check_finite=False)
+    return Posterior(beta=beta, iK=iK, chol=chol, jitter=jitter)
