@@ -1,0 +1,351 @@
+"""Cart-pole swing-up (paper section 5.1; PILCO's cart-pole).
+
+Two plants share :class:`CartPoleParams` and one state convention:
+
+``cartpole_symbolic``
+    Hand-derived equations of motion (PILCO's ``dynamics_cp``) integrated with RK4.
+``cartpole``
+    The dm-control suite cart-pole (MuJoCo), its MJCF edited to the same masses,
+    length, friction and force range, so both plants simulate the same system.
+
+Conventions
+-----------
+* State ``[x, x_dot, theta, theta_dot]`` (cart position in m, cart velocity in m/s, pole
+  angle in rad, pole angular velocity in rad/s). This is PILCO's physics in the order
+  position, velocity, angle, angular velocity (PILCO itself stores ``[x, dx, dtheta,
+  theta]``).
+* ``theta = 0`` is the pole hanging straight down and ``theta = pi`` upright (PILCO's
+  convention). ``theta`` grows when the pole tip moves towards ``+x`` from hanging: the tip
+  is at ``(x + l sin theta, -l cos theta)`` relative to the rail (the pivot). Angles are
+  **not wrapped**: ``theta`` is continuous, so the upright target at ``pi`` is not on a
+  wrapping seam; models see ``(sin theta, cos theta)`` through ``angle_indices = (2,)``.
+* Action: one channel ``u`` in ``[-1, 1]``; the horizontal force on the cart is
+  ``u * max_force`` (N). Out-of-range actions are clipped by :meth:`Plant.step`.
+* Episode: ``dt = 0.1`` s, 40 steps (4 s). Initial state ``N(0, initial_std**2 I)``: at rest
+  hanging down, ``initial_std = 0.1`` as PILCO's ``S0 = diag([0.1 0.1 0.1 0.1].^2)``.
+* Reward (paper eq. 10): ``r = exp(-d^2 / (2 w^2))`` with ``d`` the distance of the pole tip
+  to the target tip position ``(0, l)`` (pole upright above the cart at ``x = 0``). The
+  paper writes ``exp(-a d^2 / 2)`` with ``a = 0.25`` and
+  ``d^2 = x^2 + 2 x l sin theta + 2 l^2 + 2 l^2 cos theta``; we read ``a = 0.25`` as PILCO's
+  cost *width* ``w = 0.25`` m (PILCO's ``cost.width = 0.25`` for this task), not as a
+  precision (the literal reading would be a width of 2 m, wider than the whole swing).
+  The paper's ``d^2`` is exactly the squared tip distance in our convention.
+
+  On the augmented state ``z = [x, x_dot, theta, theta_dot, sin theta, cos theta]`` the
+  tip error is linear: with ``z*`` the augmented target (``sin theta* = 0``,
+  ``cos theta* = -1``), ``d = C (z - z*)`` where the rows of ``C`` are
+  ``tip_x - 0 = x + l sin theta`` and ``tip_y - l = -l cos theta - l``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from models.base import Plant, SaturatingReward, SymbolicPlant
+from models.registry import register
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+from dm_control import mujoco as dm_mujoco  # noqa: E402  (needs MUJOCO_GL set first)
+from dm_control.suite import cartpole as dm_cartpole  # noqa: E402
+
+__all__ = [
+    "CartPoleMujoco",
+    "CartPoleParams",
+    "CartPoleSymbolic",
+    "cartpole_energy",
+    "cartpole_mjcf",
+    "cartpole_ode",
+]
+
+STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
+ACTION_NAMES = ("force",)
+
+
+@dataclass(frozen=True)
+class CartPoleParams:
+    """Physical and task parameters of the cart-pole (defaults: PILCO's cart-pole).
+
+    Attributes
+    ----------
+    cart_mass : float
+        Mass of the cart ``M`` in kg.
+    pole_mass : float
+        Mass of the pole ``m`` in kg (a uniform rod; the paper's transfer parameter).
+    pole_length : float
+        Length ``l`` of the pole in m (pivot to tip).
+    friction : float
+        Viscous friction coefficient ``b`` of the cart on the rail, N/(m/s).
+    max_force : float
+        Force in N applied for action ``u = 1``.
+    gravity : float
+        Gravitational acceleration in m/s^2.
+    dt : float
+        Control period in s.
+    episode_steps : int
+        Control steps in one episode.
+    substeps : int
+        Integration steps per control period (RK4 steps for the symbolic plant, MuJoCo
+        steps for the dm-control plant); ``dt / substeps`` is the integration step.
+    reward_width : float
+        Width ``w`` (m) of the saturating reward on the tip distance.
+    initial_std : float
+        Standard deviation of every state entry in the initial-state distribution.
+    """
+
+    cart_mass: float = 0.5
+    pole_mass: float = 0.5
+    pole_length: float = 0.6
+    friction: float = 0.1
+    max_force: float = 10.0
+    gravity: float = 9.82
+    dt: float = 0.1
+    episode_steps: int = 40
+    substeps: int = 10
+    reward_width: float = 0.25
+    initial_std: float = 0.1
+
+    def __post_init__(self) -> None:
+        positive = ("cart_mass", "pole_mass", "pole_length", "max_force", "dt",
+                    "reward_width", "initial_std")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"CartPoleParams.{name} must be positive and finite, "
+                                 f"got {value!r}")
+        for name in ("friction", "gravity"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"CartPoleParams.{name} must be >= 0, got {value!r}")
+        for name in ("episode_steps", "substeps"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"CartPoleParams.{name} must be an int >= 1, got {value!r}")
+
+
+def cartpole_ode(x, u, p: CartPoleParams):
+    """Continuous-time cart-pole dynamics ``dx/dt`` (CasADi operations only).
+
+    Lagrangian mechanics of a cart (mass ``M``, viscous friction ``b``) carrying a
+    uniform rod (mass ``m``, length ``l``, inertia ``m l^2 / 12`` about its centre)
+    on a frictionless pivot; with ``F = u max_force``::
+
+        x_ddot     = (2 m l theta_dot^2 sin + 3 m g sin cos + 4 (F - b x_dot))
+                     / (4 (M + m) - 3 m cos^2)
+        theta_ddot = -(3 m l theta_dot^2 sin cos + 6 (M + m) g sin + 6 (F - b x_dot) cos)
+                     / (4 l (M + m) - 3 m l cos^2)
+
+    Parameters
+    ----------
+    x : (4,) SX, MX, DM or array
+        State ``[x, x_dot, theta, theta_dot]``.
+    u : (1,) SX, MX, DM or array
+        Action in ``[-1, 1]`` (not clipped here, so the map stays smooth).
+    p : CartPoleParams
+
+    Returns
+    -------
+    (4, 1) CasADi expression or DM
+    """
+    M, m, l, b, g = p.cart_mass, p.pole_mass, p.pole_length, p.friction, p.gravity
+    xd, th, thd = x[1], x[2], x[3]
+    force = p.max_force * u[0] - b * xd
+    s, c = ca.sin(th), ca.cos(th)
+    xdd = (2 * m * l * thd**2 * s + 3 * m * g * s * c + 4 * force) / (4 * (M + m) - 3 * m * c**2)
+    thdd = -(3 * m * l * thd**2 * s * c + 6 * (M + m) * g * s + 6 * force * c) / (
+        4 * l * (M + m) - 3 * m * l * c**2
+    )
+    return ca.vertcat(xd, xdd, thd, thdd)
+
+
+def cartpole_energy(X: np.ndarray, p: CartPoleParams) -> np.ndarray:
+    """Total mechanical energy (J) of cart-pole states, zero potential at the pivot.
+
+    Parameters
+    ----------
+    X : (4,) or (N, 4) array
+        States ``[x, x_dot, theta, theta_dot]``.
+    p : CartPoleParams
+
+    Returns
+    -------
+    float or (N,) array
+    """
+    X = np.asarray(X, dtype=float)
+    M, m, l, g = p.cart_mass, p.pole_mass, p.pole_length, p.gravity
+    xd, th, thd = X[..., 1], X[..., 2], X[..., 3]
+    kinetic = (0.5 * (M + m) * xd**2 + 0.5 * m * l * np.cos(th) * xd * thd
+               + m * l**2 * thd**2 / 6)
+    potential = -0.5 * m * g * l * np.cos(th)
+    return kinetic + potential
+
+
+def _setup(plant: Plant, name: str, p: CartPoleParams) -> None:
+    """Set the attributes both cart-pole plants share."""
+    plant.name = name
+    plant.params = p
+    plant.state_names = STATE_NAMES
+    plant.action_names = ACTION_NAMES
+    plant.action_low = np.array([-1.0])
+    plant.action_high = np.array([1.0])
+    plant.dt = p.dt
+    plant.episode_steps = p.episode_steps
+    plant.angle_indices = (2,)
+    plant.initial_mean = np.zeros(4)
+    plant.initial_cov = p.initial_std**2 * np.eye(4)
+    plant.target = np.array([0.0, 0.0, np.pi, 0.0])
+    l = p.pole_length
+    # Rows: tip_x error = x + l sin(theta), tip_y error = -l cos(theta) - l, as a linear
+    # map of z - z* on z = [x, x_dot, theta, theta_dot, sin theta, cos theta].
+    C = np.array([[1.0, 0.0, 0.0, 0.0, l, 0.0],
+                  [0.0, 0.0, 0.0, 0.0, 0.0, -l]])
+    plant.reward_spec = SaturatingReward(C, p.reward_width)
+
+
+@register("cartpole_symbolic", CartPoleParams,
+          "cart-pole swing-up, hand-derived uniform-rod dynamics, RK4 (PILCO dynamics_cp)")
+class CartPoleSymbolic(SymbolicPlant):
+    """Hand-derived cart-pole (see :func:`cartpole_ode`), ``substeps`` RK4 steps per ``dt``.
+
+    Parameters
+    ----------
+    params : CartPoleParams
+    """
+
+    def __init__(self, params: CartPoleParams | None = None) -> None:
+        p = CartPoleParams() if params is None else params
+        _setup(self, "cartpole_symbolic", p)
+        self.substeps = p.substeps
+
+    def dynamics(self, x, u):
+        """``dx/dt`` at state ``x`` (4,), action ``u`` (1,); see :func:`cartpole_ode`."""
+        return cartpole_ode(x, u, self.params)
+
+
+def cartpole_mjcf(p: CartPoleParams) -> tuple[str, dict[str, bytes]]:
+    """The dm-control suite cart-pole MJCF edited to the parameters ``p``.
+
+    Edits (each brings MuJoCo's model to the equations of :func:`cartpole_ode`):
+
+    * ``<option>``: ``timestep = dt / substeps`` (0.01 s by default, the suite's own),
+      RK4 as in the suite, gravity ``p.gravity``;
+    * slider: no joint limits (the paper's ``x`` is unbounded; the suite's +-1.8 m rail is
+      a soft constraint), damping ``p.friction`` (viscous cart friction); contacts are
+      already disabled in the suite model, so the rail is contact-free;
+    * cart geom mass ``p.cart_mass``;
+    * pole: hinge damping 0 (PILCO's pivot is frictionless; the suite uses 2e-6), geom
+      length ``p.pole_length`` (visual only) and an explicit ``<inertial>``: mass
+      ``p.pole_mass`` at ``l / 2`` with inertia ``m l^2 / 12`` about the hinge-parallel
+      axes, i.e. a uniform rod instead of the suite's 0.1 kg capsule;
+    * motor: ``gear = p.max_force`` and ``ctrlrange = [-1, 1]``.
+
+    Parameters
+    ----------
+    p : CartPoleParams
+
+    Returns
+    -------
+    xml : str
+    assets : dict of str to bytes, the suite's include files
+    """
+    xml_bytes, assets = dm_cartpole.get_model_and_assets()
+    root = ET.fromstring(xml_bytes)
+
+    option = root.find("option")
+    option.set("timestep", repr(p.dt / p.substeps))
+    option.set("integrator", "RK4")
+    option.set("gravity", f"0 0 {-p.gravity!r}")
+
+    pole_default = root.find("./default/default[@class='pole']")
+    pole_default.find("joint").set("damping", "0")
+    pole_geom = pole_default.find("geom")
+    pole_geom.set("fromto", f"0 0 0 0 0 {p.pole_length!r}")
+
+    slider = root.find(".//joint[@name='slider']")
+    for attr in ("range", "solreflimit"):
+        slider.attrib.pop(attr, None)
+    slider.set("limited", "false")
+    slider.set("damping", repr(p.friction))
+    slider.set("armature", "0")
+
+    root.find(".//geom[@name='cart']").set("mass", repr(p.cart_mass))
+
+    pole = root.find(".//body[@name='pole_1']")
+    m, l = p.pole_mass, p.pole_length
+    i_rod = m * l**2 / 12
+    i_axial = 1e-6 * i_rod  # a thin rod has ~no inertia about its axis; MuJoCo needs > 0
+    inertial = ET.Element("inertial", {
+        "pos": f"0 0 {l / 2!r}",
+        "mass": repr(m),
+        "diaginertia": f"{i_rod!r} {i_rod!r} {i_axial!r}",
+    })
+    pole.insert(0, inertial)
+
+    motor = root.find("./actuator/motor[@name='slide']")
+    motor.set("gear", repr(p.max_force))
+    motor.set("ctrllimited", "true")
+    motor.set("ctrlrange", "-1 1")
+
+    return ET.tostring(root, encoding="unicode"), dict(assets)
+
+
+@register("cartpole", CartPoleParams,
+          "cart-pole swing-up, dm-control suite MuJoCo physics edited to PILCO's parameters")
+class CartPoleMujoco(Plant):
+    """The dm-control cart-pole physics (see :func:`cartpole_mjcf`).
+
+    Coordinates: MuJoCo's ``qpos = [slider, hinge]`` with hinge angle ``phi = 0`` upright
+    and ``phi`` positive rotating the pole about ``+y`` (tip towards ``+x``), mapped as
+
+    ``x = qpos[0]``, ``theta = pi - qpos[1]``, ``x_dot = qvel[0]``,
+    ``theta_dot = -qvel[1]``
+
+    (the tip is at ``x + l sin phi = x + l sin theta``, height ``l cos phi = -l cos theta``).
+    ``theta`` is not wrapped, matching the symbolic plant.
+
+    Parameters
+    ----------
+    params : CartPoleParams
+    """
+
+    def __init__(self, params: CartPoleParams | None = None) -> None:
+        p = CartPoleParams() if params is None else params
+        _setup(self, "cartpole", p)
+        xml, assets = cartpole_mjcf(p)
+        self.physics = dm_mujoco.Physics.from_xml_string(xml, assets)
+        self._n_sub = p.substeps
+
+    @staticmethod
+    def to_mujoco(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Our state (4,) to MuJoCo ``(qpos, qvel)``, each (2,)."""
+        return np.array([x[0], np.pi - x[2]]), np.array([x[1], -x[3]])
+
+    @staticmethod
+    def from_mujoco(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        """MuJoCo ``qpos`` (2,), ``qvel`` (2,) to our state (4,)."""
+        return np.array([qpos[0], qvel[0], np.pi - qpos[1], -qvel[1]])
+
+    def _set_state(self, x: np.ndarray) -> np.ndarray:
+        qpos, qvel = self.to_mujoco(x)
+        data = self.physics.data
+        data.qpos[:] = qpos
+        data.qvel[:] = qvel
+        data.ctrl[:] = 0.0
+        data.time = 0.0
+        self.physics.forward()
+        return self.from_mujoco(data.qpos, data.qvel)
+
+    def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        data = self.physics.data
+        # The simulator normally already holds x; write it only if someone moved it.
+        if not np.array_equal(self.from_mujoco(data.qpos, data.qvel), x):
+            self._set_state(x)
+        self.physics.set_control(u)
+        self.physics.step(self._n_sub)
+        return self.from_mujoco(data.qpos, data.qvel)
