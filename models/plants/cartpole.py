@@ -43,6 +43,7 @@ import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from numbers import Integral
 
 import casadi as ca
 import numpy as np
@@ -125,7 +126,7 @@ class CartPoleParams:
                 raise ValueError(f"CartPoleParams.{name} must be >= 0, got {value!r}")
         for name in ("episode_steps", "substeps"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
+            if isinstance(value, bool) or not (isinstance(value, Integral) and value >= 1):
                 raise ValueError(f"CartPoleParams.{name} must be an int >= 1, got {value!r}")
 
 

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from numbers import Integral
 
 import casadi as ca
 import numpy as np
@@ -125,7 +126,7 @@ class MountainCarParams:
                 raise ValueError(f"MountainCarParams.{name} is invalid: {value!r}")
         for name in ("episode_steps", "substeps"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
+            if isinstance(value, bool) or not (isinstance(value, Integral) and value >= 1):
                 raise ValueError(f"MountainCarParams.{name} must be an int >= 1, got {value!r}")
 
 
