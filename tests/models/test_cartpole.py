@@ -1,0 +1,176 @@
+"""Physics checks of the cart-pole plants (symbolic ODE and dm-control MuJoCo model)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import models
+from models.plants.cartpole import CartPoleMujoco, CartPoleParams, cartpole_energy
+
+RNG_SEED = 20160501
+
+
+def _trajectory(plant: models.Plant, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """(len(U) + 1, 4) states from ``x0`` under the open-loop actions ``U`` (T, 1)."""
+    X = [plant.reset(np.random.default_rng(RNG_SEED), x0)]
+    X.extend(plant.step(u) for u in U)
+    return np.array(X)
+
+
+def _free_swing(x0: np.ndarray, substeps: int, steps: int = 20) -> np.ndarray:
+    """Unforced, frictionless symbolic cart-pole: (steps + 1, 4) states over steps * 0.1 s."""
+    plant = models.load("cartpole_symbolic", friction=0.0, substeps=substeps)
+    return _trajectory(plant, x0, np.zeros((steps, 1)))
+
+
+def _order(h: np.ndarray, err: np.ndarray) -> float:
+    """Least-squares slope of log(err) against log(h)."""
+    return float(np.polyfit(np.log(h), np.log(err), 1)[0])
+
+
+# ----------------------------------------------------------------- conventions
+def test_distance_is_the_geometric_tip_distance():
+    plant = models.load("cartpole_symbolic")
+    l = plant.params.pole_length
+    rng = np.random.default_rng(RNG_SEED)
+    for _ in range(20):
+        x = rng.normal(scale=[1.0, 1.0, 3.0, 3.0])
+        tip = np.array([x[0] + l * np.sin(x[2]), -l * np.cos(x[2])])
+        target_tip = np.array([0.0, l])
+        assert plant.distance(x) == pytest.approx(np.linalg.norm(tip - target_tip), abs=1e-12)
+        # The paper's closed form of d^2 (section 5.1) is the same quantity.
+        d2_paper = x[0] ** 2 + 2 * x[0] * l * np.sin(x[2]) + 2 * l**2 + 2 * l**2 * np.cos(x[2])
+        assert plant.distance(x) ** 2 == pytest.approx(d2_paper, abs=1e-12)
+    hanging = np.zeros(4)
+    assert plant.distance(hanging) == pytest.approx(2 * l)
+    assert plant.reward(hanging) == pytest.approx(np.exp(-0.5 * (2 * l / 0.25) ** 2))
+
+
+@pytest.mark.parametrize("name", ["cartpole_symbolic", "cartpole"])
+def test_hanging_and_upright_are_equilibria(name):
+    plant = models.load(name)
+    for theta in (0.0, np.pi):
+        x0 = np.array([0.3, 0.0, theta, 0.0])
+        X = _trajectory(plant, x0, np.zeros((5, 1)))
+        np.testing.assert_allclose(X, np.tile(x0, (6, 1)), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["cartpole_symbolic", "cartpole"])
+def test_positive_force_accelerates_cart_right_and_swings_pole_back(name):
+    plant = models.load(name)
+    x1 = _trajectory(plant, np.zeros(4), np.ones((1, 1)))[1]
+    assert x1[0] > 0 and x1[1] > 0  # cart pushed towards +x
+    assert x1[2] < 0 and x1[3] < 0  # hanging pole lags behind: tip swings towards -x
+
+
+def test_friction_dissipates_energy():
+    plant = models.load("cartpole_symbolic")
+    X = _trajectory(plant, np.array([0.0, 1.0, 1.0, 0.0]), np.zeros((20, 1)))
+    E = cartpole_energy(X, plant.params)
+    assert np.all(np.diff(E) < 0)
+
+
+# -------------------------------------------------- energy and RK4 convergence
+def test_frictionless_unforced_cartpole_conserves_energy():
+    # A large swing (pole beyond horizontal, cart moving) at the default 10 RK4 steps
+    # per 0.1 s: RK4 is not symplectic, so energy drifts by O(h^4), here < 1e-5 relative.
+    x0 = np.array([0.0, 0.5, 2.0, 1.0])
+    X = _free_swing(x0, substeps=10, steps=40)
+    E = cartpole_energy(X, models.default_params("cartpole_symbolic"))
+    scale = np.abs(E).max()
+    assert np.abs(E - E[0]).max() < 1e-5 * scale
+    assert np.ptp(X[:, 2]) > 1.0  # the pole really swings
+
+
+def test_rk4_state_error_converges_at_fourth_order():
+    # Error at t = 2 s against a 512-substep reference; h = 0.1 / substeps.
+    x0 = np.array([0.0, 0.0, 1.0, 0.0])
+    reference = _free_swing(x0, substeps=512)[-1]
+    substeps = np.array([8, 16, 32, 64])
+    err = np.array([np.abs(_free_swing(x0, s)[-1] - reference).max() for s in substeps])
+    slope = _order(0.1 / substeps, err)
+    assert slope == pytest.approx(4.0, abs=0.2), (slope, err)
+
+
+def test_rk4_energy_error_converges_at_fourth_order():
+    # The energy error's h^4 coefficient is small, so the observed slope approaches 4 from
+    # above (local slopes ~4.4 -> 4.2 here); fit over the finer step sizes.
+    x0 = np.array([0.0, 0.0, 1.0, 0.0])
+    p = models.default_params("cartpole_symbolic")
+    E0 = cartpole_energy(x0, p)
+    substeps = np.array([16, 32, 64, 128])
+    err = np.array([abs(cartpole_energy(_free_swing(x0, s)[-1], p) - E0) for s in substeps])
+    slope = _order(0.1 / substeps, err)
+    assert slope == pytest.approx(4.0, abs=0.4), (slope, err)
+    assert np.all(np.diff(err) < 0)
+
+
+# ---------------------------------------------- dm-control vs hand-derived ODE
+def test_mjcf_edits_reach_the_mujoco_model():
+    p = CartPoleParams(pole_mass=1.5, pole_length=0.8, cart_mass=0.7, friction=0.2,
+                       max_force=12.0)
+    plant = CartPoleMujoco(p)
+    model = plant.physics.named.model
+    assert model.body_mass["pole_1"] == pytest.approx(1.5)
+    assert model.body_mass["cart"] == pytest.approx(0.7)
+    np.testing.assert_allclose(model.body_ipos["pole_1"], [0, 0, 0.4])
+    np.testing.assert_allclose(model.body_inertia["pole_1"][:2], 1.5 * 0.8**2 / 12)
+    assert model.dof_damping["slider"] == pytest.approx(0.2)
+    assert model.dof_damping["hinge_1"] == 0.0
+    assert not model.jnt_limited["slider"]
+    assert model.actuator_gear["slide"][0] == pytest.approx(12.0)
+    assert plant.physics.model.opt.timestep == pytest.approx(0.01)
+    np.testing.assert_allclose(plant.physics.model.opt.gravity, [0, 0, -9.82])
+
+
+def test_state_mapping_round_trips_through_mujoco():
+    plant = models.load("cartpole")
+    x = np.array([0.4, -0.3, 2.5, 1.7])
+    plant.reset(np.random.default_rng(RNG_SEED), x)
+    np.testing.assert_allclose(plant.state, x, atol=1e-15)
+    # Hanging down (theta = 0) is MuJoCo's hinge angle pi; the tip is below the pivot.
+    plant.reset(np.random.default_rng(RNG_SEED), np.zeros(4))
+    physics = plant.physics
+    assert physics.named.data.qpos["hinge_1"] == pytest.approx(np.pi)
+    com = physics.named.data.xipos["pole_1"]
+    pivot = physics.named.data.xpos["cart"]
+    assert com[2] - pivot[2] == pytest.approx(-plant.params.pole_length / 2)
+
+
+@pytest.mark.parametrize("overrides", [
+    {},
+    {"pole_mass": 2.0},
+    {"pole_mass": 0.25, "pole_length": 1.0, "friction": 0.0},
+])
+def test_dm_control_and_symbolic_cartpole_agree(overrides):
+    """1 s of open-loop simulation (a 1 Hz sinusoidal force) from near hanging.
+
+    Both plants integrate the same rigid-body equations with classical RK4 at the same
+    0.01 s step (MuJoCo's suite timestep; 10 substeps of the symbolic plant), MuJoCo's
+    slider is contact-free and unlimited, its hinge undamped, the pole a uniform rod.
+    The residual is therefore floating-point round-off (measured ~5e-15 on a swing of
+    ~8 rad/s); the tolerance 1e-9 leaves room for round-off growth but would catch any
+    modelling difference (measured: the suite's 2e-6 hinge damping alone gives 1.2e-4,
+    gravity 9.81 instead of 9.82 gives 2e-2, the suite's capsule inertia with a 0.5 kg
+    mass gives 1.0).
+    """
+    sym = models.load("cartpole_symbolic", **overrides)
+    mjc = models.load("cartpole", **overrides)
+    t = np.arange(10) * sym.dt
+    U = 0.8 * np.sin(2 * np.pi * t)[:, None]
+    x0 = np.array([0.0, 0.0, 0.1, 0.0])
+    X_sym, X_mjc = _trajectory(sym, x0, U), _trajectory(mjc, x0, U)
+    assert np.ptp(X_sym[:, 2]) > 0.5  # the pole swings substantially
+    np.testing.assert_allclose(X_mjc, X_sym, rtol=0, atol=1e-9)
+
+
+def test_dm_control_cartpole_differs_when_parameters_differ():
+    # The agreement above is not vacuous: a 2x heavier pole in MuJoCo changes the
+    # trajectory far beyond the tolerance.
+    t = np.arange(10) * 0.1
+    U = 0.8 * np.sin(2 * np.pi * t)[:, None]
+    x0 = np.array([0.0, 0.0, 0.1, 0.0])
+    X_sym = _trajectory(models.load("cartpole_symbolic"), x0, U)
+    X_mjc = _trajectory(models.load("cartpole", pole_mass=1.0), x0, U)
+    assert np.abs(X_mjc - X_sym).max() > 1e-2
