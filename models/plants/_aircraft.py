@@ -40,6 +40,7 @@ __all__ = [
     "rigid_body_derivative",
     "rotation_body_to_world",
     "smooth_clip01",
+    "softplus",
     "task_spec",
 ]
 
@@ -65,12 +66,12 @@ class GroundParams:
         Gravitational acceleration [m/s^2].
     contact_frequency : float
         Natural frequency ``omega_c`` of the vertical ground spring [rad/s]; the spring
-        stiffness is ``mass * omega_c**2``, so the static sink is ``gravity / omega_c**2``
-        (0.44 mm at 150 rad/s) whatever the mass.
+        stiffness is ``mass * omega_c**2`` whatever the mass (the spring is preloaded so the
+        craft rests at exactly ``z = 0``; see :func:`contact_wrench`).
     contact_damping_ratio : float
         Damping ratio of the vertical ground spring-damper [-].
     contact_smoothing : float
-        Width ``eps`` of the smooth penetration ``(-z + sqrt(z^2 + eps^2)) / 2`` [m].
+        Width ``eps`` of the softplus penetration ``eps softplus(a0 - z / eps)`` [m].
     ground_friction : float
         Coulomb friction coefficient skid/ground, smoothed with ``tanh`` [-].
     friction_slip_speed : float
@@ -126,11 +127,12 @@ class GroundParams:
 
 
 def smooth_clip01(c, eps: float):
-    """Smooth, exactly-zero-at-zero saturation of a rotor command to about ``[0, 1]``.
+    """Smooth saturation of a rotor command to about ``[0, 1]``.
 
-    ``s(c) = h(c) - h(c - 1) - s0`` with the smooth ramp ``h(c) = (c + sqrt(c^2 + eps^2))/2``
-    and ``s0`` chosen so that ``s(0) = 0``. It is within ``eps^2 / 4`` of ``c`` well inside
-    ``[0, 1]``, tends to ``-s0 ~ -eps/2`` for ``c -> -inf`` and to ``1 - s0`` for ``c -> inf``.
+    ``s(c) = h(c) - h(c - 1)`` with the smooth ramp ``h(c) = (c + sqrt(c^2 + eps^2)) / 2``.
+    Inside ``(0, 1)`` it differs from ``c`` by less than
+    ``eps^2 / (4 min(c, 1 - c))``; it tends to 0 for ``c -> -inf`` and to 1 for
+    ``c -> inf``, and ``s(0) = eps / 2 + O(eps^2)``. Defined and smooth for every real ``c``.
 
     Parameters
     ----------
@@ -141,9 +143,16 @@ def smooth_clip01(c, eps: float):
     -------
     scalar expression of the same kind
     """
-    s0 = 0.5 * eps - 0.5 * (-1.0 + np.sqrt(1.0 + eps**2))
-    return (0.5 * (c + ca.sqrt(c**2 + eps**2))
-            - 0.5 * ((c - 1) + ca.sqrt((c - 1) ** 2 + eps**2)) - s0)
+    return 0.5 * (c + ca.sqrt(c**2 + eps**2)) - 0.5 * ((c - 1) + ca.sqrt((c - 1) ** 2 + eps**2))
+
+
+def softplus(a):
+    """Overflow-free ``log(1 + exp(a))``, smooth for every real ``a``.
+
+    Computed as ``log1p(exp(min(a, 30))) + max(a - 30, 0)``; the two branches agree to
+    1e-13 in value and slope at ``a = 30``, so the min/max introduce no visible kink.
+    """
+    return ca.log1p(ca.exp(ca.fmin(a, 30.0))) + ca.fmax(a - 30.0, 0.0)
 
 
 def ground_effect_gain(rotor_height, rotor_radius: float, cap: float):
@@ -189,19 +198,21 @@ def rotation_body_to_world(phi, theta, psi):
 
 
 def contact_wrench(x, mass: float, inertia: tuple[float, float, float], g: GroundParams):
-    """Smooth ground reaction below ``z = 0``: spring-damper, friction, levelling moment.
+    """Smooth ground reaction near ``z = 0``: spring-damper, friction, levelling moment.
 
-    With penetration ``d = (-z + sqrt(z^2 + eps^2)) / 2`` (a smooth ``max(-z, 0)``), static
-    sink ``d0 = gravity / omega_c^2`` and load gate ``s = tanh(d / d0)`` (about 0.76 at rest,
-    below 2e-5 in flight above 1.5 m):
+    The penetration is a softplus ``d = eps softplus(a0 - z / eps)`` (a smooth
+    ``max(-z, 0)``, exponentially small above ``z ~ 20 eps``), preloaded by
+    ``a0 = log(expm1(d0 / eps))`` so that ``d(0) = d0 = gravity / omega_c^2``: the weight is
+    carried exactly at ``z = 0``, which is therefore the rest state. With the load gate
+    ``s = tanh(d / d0)`` (``tanh 1`` at rest, zero in flight):
 
     * vertical force ``m omega_c^2 d - 2 zeta m omega_c vz s``;
     * friction ``-mu m g s tanh(v_xy / v_s)`` on each horizontal velocity component;
     * body moments ``-s I_xx (omega_l^2 phi + 2 zeta_l omega_l p)`` (same for pitch) and
       ``-s I_zz 2 zeta_l omega_l r`` (yaw damping of the skids).
 
-    The friction and moment are gated by the bounded ``s`` rather than by the spring force
-    so that a hard landing cannot make them stiff enough to destabilise RK4.
+    The friction and moments are gated by the bounded ``s`` rather than by the spring
+    force so that a hard landing cannot make them stiff enough to destabilise RK4.
 
     Parameters
     ----------
@@ -221,8 +232,10 @@ def contact_wrench(x, mass: float, inertia: tuple[float, float, float], g: Groun
     wc, zc = g.contact_frequency, g.contact_damping_ratio
     wl, zl = g.levelling_frequency, g.levelling_damping_ratio
     eps = g.contact_smoothing
-    depth = 0.5 * (-z + ca.sqrt(z**2 + eps**2))
-    gate = ca.tanh(depth * wc**2 / g.gravity)
+    d0 = g.gravity / wc**2
+    a0 = float(np.log(np.expm1(d0 / eps)))
+    depth = eps * softplus(a0 - z / eps)
+    gate = ca.tanh(depth / d0)
     fz = mass * wc**2 * depth - 2.0 * zc * mass * wc * vz * gate
     mu_n = g.ground_friction * mass * g.gravity * gate
     fx = -mu_n * ca.tanh(vx / g.friction_slip_speed)

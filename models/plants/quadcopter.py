@@ -116,7 +116,8 @@ class Quadcopter(air.AircraftMixin, SymbolicPlant):
         """The mixer: ``(throttle, roll, pitch, yaw)`` to the four rotor commands.
 
         ``c_i = throttle + k_r s_y,i roll - k_p s_x,i pitch + k_y spin_i yaw`` (signs from
-        :data:`ROTOR_LAYOUT`), then smoothly saturated to about [0, 1].
+        :data:`ROTOR_LAYOUT`), then smoothly saturated to about [0, 1]
+        (:func:`models.plants._aircraft.smooth_clip01`).
 
         Parameters
         ----------
@@ -134,11 +135,18 @@ class Quadcopter(air.AircraftMixin, SymbolicPlant):
         return out
 
     def rotor_thrusts(self, x, u):
-        """Thrust of each rotor ``T_i = k_GE(z) T_max c_i^2`` [N], a list of 4 expressions."""
+        """Thrust of each rotor ``T_i = k_GE(z) T_max (c_i^2 - c_0^2)`` [N], 4 expressions.
+
+        ``c_i`` are the smoothly saturated rotor commands and ``c_0`` that of a zero
+        command (about ``command_smoothing / 2``), so zero commands give exactly zero
+        thrust; a negative mixed command gives at most ``T_max c_0^2`` (5 mN) of negative
+        thrust.
+        """
         P = self.params
         gain = air.ground_effect_gain(x[2] + P.rotor_height, P.rotor_radius,
                                       P.ground_effect_cap)
-        return [gain * P.max_rotor_thrust * c**2 for c in self.rotor_commands(u)]
+        c0_sq = float(air.smooth_clip01(ca.DM(0.0), P.command_smoothing)) ** 2
+        return [gain * P.max_rotor_thrust * (c**2 - c0_sq) for c in self.rotor_commands(u)]
 
     def dynamics(self, x, u):
         """Continuous-time ``dx/dt`` of the quadrotor.
