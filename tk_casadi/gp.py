@@ -466,12 +466,6 @@ def fit_gp(
         objective = ca.Function(f"gp_obj_{a}", [h], [f_expr])
         lbx, ubx = _bounds(log_std_x, float(log_std_y[a]), opts)
 
-        def feasible(x, lbx=lbx, ubx=ubx):
-            return bool(
-                np.all(x >= lbx - 1e-9) and np.all(x <= ubx + 1e-9)
-                and x[D] - x[D + 1] <= log_snr_max + 1e-9
-            )
-
         h_init = _project(H0[:, a], lbx, ubx, log_snr_max)
         f_init = float(objective(h_init))
         starts = [h_init] + [
@@ -483,8 +477,9 @@ def fit_gp(
         for x0 in starts:
             sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=log_snr_max)
             st = solver.stats()
-            x = np.array(sol["x"], dtype=float).reshape(-1)
-            fx = float(objective(x)) if feasible(x) else np.inf
+            # IPOPT may relax bounds by ~1e-8: project, so the bounds hold exactly
+            x = _project(np.array(sol["x"], dtype=float).reshape(-1), lbx, ubx, log_snr_max)
+            fx = float(objective(x))
             fx = fx if np.isfinite(fx) else np.inf
             if best is None or fx < best[0]:
                 best = (fx, x, str(st["return_status"]), bool(st["success"]),

@@ -1,0 +1,388 @@
+"""Tests of tk_casadi.gp: LML and gradient, IPOPT fitting, the immutable GPModel."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from tk_casadi.errors import DataError, JitterWarning
+from tk_casadi.gp import (
+    FitWarning,
+    GPFitOptions,
+    GPModel,
+    _LMLCallback,
+    fit_gp,
+    initial_log_hyp,
+    lml_and_gradient,
+)
+
+
+# ------------------------------------------------------------- slow NumPy references
+def ref_kernel(X1, X2, h):
+    """Loop-based SE-ARD kernel ``alpha^2 exp(-1/2 sum_d ((x_d - x'_d) / l_d)^2)``."""
+    D = X1.shape[1]
+    K = np.empty((X1.shape[0], X2.shape[0]))
+    for i in range(X1.shape[0]):
+        for j in range(X2.shape[0]):
+            r2 = sum(((X1[i, d] - X2[j, d]) / np.exp(h[d])) ** 2 for d in range(D))
+            K[i, j] = np.exp(2 * h[D]) * np.exp(-0.5 * r2)
+    return K
+
+
+def ref_lml(X, y, h):
+    n, D = X.shape
+    K = ref_kernel(X, X, h) + np.exp(2 * h[D + 1]) * np.eye(n)
+    _, logdet = np.linalg.slogdet(K)
+    return -0.5 * y @ np.linalg.solve(K, y) - 0.5 * logdet - 0.5 * n * np.log(2 * np.pi)
+
+
+def ref_lml_grad(X, y, h):
+    """``1/2 tr((a a^T - K^-1) dK/dh)`` with each dK/dh built entry by entry."""
+    n, D = X.shape
+    Kf = ref_kernel(X, X, h)
+    K = Kf + np.exp(2 * h[D + 1]) * np.eye(n)
+    iK = np.linalg.inv(K)
+    a = iK @ y
+    W = np.outer(a, a) - iK
+    dKs = []
+    for d in range(D):
+        dK = np.empty((n, n))
+        for i in range(n):
+            for j in range(n):
+                dK[i, j] = Kf[i, j] * ((X[i, d] - X[j, d]) / np.exp(h[d])) ** 2
+        dKs.append(dK)
+    dKs.append(2 * Kf)
+    dKs.append(2 * np.exp(2 * h[D + 1]) * np.eye(n))
+    return np.array([0.5 * np.trace(W @ dK) for dK in dKs])
+
+
+def ref_predict(X, Y, H, x):
+    """Plain GP prediction at one input: mean and latent variance per output."""
+    D, E = X.shape[1], Y.shape[1]
+    mean, var = np.empty(E), np.empty(E)
+    for a in range(E):
+        K = ref_kernel(X, X, H[:, a]) + np.exp(2 * H[D + 1, a]) * np.eye(X.shape[0])
+        k = ref_kernel(X, x[None, :], H[:, a])[:, 0]
+        mean[a] = k @ np.linalg.solve(K, Y[:, a])
+        var[a] = np.exp(2 * H[D, a]) - k @ np.linalg.solve(K, k)
+    return mean, var
+
+
+def ref_penalty(h, log_std_x, opts: GPFitOptions):
+    """hypCurb's penalties: length-scales around the input std, and the SNR."""
+    D = log_std_x.size
+    p = opts.penalty_power
+    ls = np.sum(((h[:D] - log_std_x) / np.log(opts.ls_max)) ** p)
+    return ls + ((h[D] - h[D + 1]) / np.log(opts.snr_max)) ** p
+
+
+def toy_data(rng, n=40, D=2, E=2, noise=0.05):
+    X = rng.uniform(-2, 2, size=(n, D))
+    Y = np.column_stack([np.sin(X[:, 0] + a) + 0.3 * X[:, -1] for a in range(E)])
+    return X, Y + noise * rng.standard_normal(Y.shape)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    rng = np.random.default_rng(1)
+    X, Y = toy_data(rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FitWarning)
+        model = fit_gp(X, Y)
+    return X, Y, model
+
+
+# -------------------------------------------------------------------- LML and gradient
+def test_lml_and_gradient_match_loop_reference_and_finite_differences():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(25, 3))
+    y = np.sin(X[:, 0]) + 0.1 * rng.standard_normal(25)
+    h = np.array([0.2, -0.3, 0.5, 0.1, -1.5])
+    lml, grad = lml_and_gradient(X, y, h)
+    assert lml == pytest.approx(ref_lml(X, y, h), rel=1e-10, abs=1e-9)
+    np.testing.assert_allclose(grad, ref_lml_grad(X, y, h), rtol=1e-8, atol=1e-8)
+    eps = 1e-5
+    fd = np.array([
+        (ref_lml(X, y, h + eps * e) - ref_lml(X, y, h - eps * e)) / (2 * eps)
+        for e in np.eye(h.size)
+    ])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6)
+
+
+def test_lml_callback_gives_casadi_the_exact_gradient():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(20, 2))
+    y = np.cos(X[:, 1]) + 0.1 * rng.standard_normal(20)
+    cb = _LMLCallback("lml_test", X, y)
+    h = ca.MX.sym("h", 4)
+    f = ca.Function("f", [h], [cb(h), ca.gradient(cb(h), h)])
+    h0 = np.array([0.1, 0.4, -0.2, -2.0])
+    val, grad = f(h0)
+    assert float(val) == pytest.approx(ref_lml(X, y, h0), rel=1e-10)
+    np.testing.assert_allclose(np.array(grad).ravel(), ref_lml_grad(X, y, h0), rtol=1e-8)
+
+
+# ----------------------------------------------------------------------------- fitting
+def test_recovers_hyperparameters_of_gp_prior_samples():
+    rng = np.random.default_rng(3)
+    n, h_true = 200, np.array([np.log(0.8), np.log(2.0), np.log(1.5), np.log(0.1)])
+    X = rng.uniform(-3, 3, size=(n, 2))
+    K = ref_kernel(X, X, h_true) + np.exp(2 * h_true[3]) * np.eye(n)
+    y = np.linalg.cholesky(K) @ rng.standard_normal(n)
+    model = fit_gp(X, y)
+    h = model.log_hyp[:, 0]
+    # sampling variability: the Fisher information (minus the LML Hessian at the optimum)
+    eps = 1e-4
+    hess = np.array([
+        (lml_and_gradient(X, y, h + eps * e)[1] - lml_and_gradient(X, y, h - eps * e)[1])
+        / (2 * eps)
+        for e in np.eye(4)
+    ])
+    std = np.sqrt(np.diag(np.linalg.inv(-0.5 * (hess + hess.T))))
+    assert np.all(std < 0.5), std  # the data do pin the hyper-parameters down
+    assert np.all(np.abs(h - h_true) < 4 * std), (h, h_true, std)
+
+
+def test_fit_improves_on_initial_point_and_is_a_local_optimum(fitted):
+    X, Y, model = fitted
+    opts = GPFitOptions()
+    log_std_x = np.log(X.std(0, ddof=1))
+    H0 = initial_log_hyp(X, Y)
+    rng = np.random.default_rng(4)
+    for a in range(Y.shape[1]):
+        h = model.log_hyp[:, a]
+
+        def obj(v, a=a):
+            return -lml_and_gradient(X, Y[:, a], v)[0] + ref_penalty(v, log_std_x, opts)
+
+        assert model.fit_report.objective[a] == pytest.approx(obj(h), rel=1e-9, abs=1e-9)
+        assert model.fit_report.objective_init[a] == pytest.approx(obj(H0[:, a]), rel=1e-9)
+        assert model.log_marginal_likelihood()[a] > lml_and_gradient(X, Y[:, a], H0[:, a])[0]
+        for _ in range(20):
+            step = 0.05 * rng.standard_normal(h.size)
+            assert obj(h) <= obj(h + step) + 1e-6
+        assert model.fit_report.success[a]
+
+
+def test_warm_start_from_optimum_stays_there(fitted):
+    X, Y, model = fitted
+    warm = fit_gp(X, Y, init_log_hyp=model.log_hyp)
+    np.testing.assert_allclose(warm.fit_report.objective, model.fit_report.objective, atol=1e-4)
+    assert max(warm.fit_report.iterations) <= max(model.fit_report.iterations)
+
+
+def test_restarts_keep_the_best_and_are_seeded(fitted):
+    X, Y, model = fitted
+    opts = GPFitOptions(restarts=2, seed=7)
+    r1 = fit_gp(X, Y, opts)
+    r2 = fit_gp(X, Y, opts)
+    np.testing.assert_array_equal(r1.log_hyp, r2.log_hyp)
+    assert np.all(r1.fit_report.objective <= model.fit_report.objective + 1e-8)
+
+
+def test_subsample_fits_on_max_points_but_predicts_with_all():
+    rng = np.random.default_rng(5)
+    X, Y = toy_data(rng, n=80, E=1)
+    model = fit_gp(X, Y, GPFitOptions(max_points=30, seed=1))
+    assert model.fit_report.n_fit_points == 30
+    assert model.n_points == 80
+    assert model.posterior.beta.shape == (80, 1)
+
+
+def test_snr_bound_holds_on_noise_free_data():
+    X = np.linspace(-3, 3, 60)[:, None]
+    y = np.sin(X[:, 0])
+    loose = fit_gp(X, y, GPFitOptions(snr_max=1e5))
+    assert loose.signal_to_noise[0] > 200  # the data do push the SNR up ...
+    tight = fit_gp(X, y, GPFitOptions(snr_max=100))
+    assert tight.signal_to_noise[0] <= 100 * (1 + 1e-6)  # ... and the bound holds
+    assert tight.signal_to_noise[0] > 50
+
+
+def test_ipopt_failure_is_reported_not_raised(fitted):
+    X, Y, _ = fitted
+    with pytest.warns(FitWarning, match="Maximum_Iterations_Exceeded"):
+        model = fit_gp(X, Y, GPFitOptions(max_iter=1))
+    assert model.fit_status == ("Maximum_Iterations_Exceeded",) * 2
+    assert not any(model.fit_report.success)
+    assert np.all(model.fit_report.objective <= model.fit_report.objective_init)
+    assert np.all(np.isfinite(model.predict(X[:3])[0]))
+
+
+# ------------------------------------------------------------------------- bad input
+def test_nan_in_data_names_the_row():
+    rng = np.random.default_rng(6)
+    X, Y = toy_data(rng, n=20)
+    X[7, 1] = np.nan
+    with pytest.raises(DataError, match=r"inputs .*rows \[7\]"):
+        fit_gp(X, Y)
+    X[7, 1] = 0.0
+    Y[3, 0] = np.inf
+    with pytest.raises(DataError, match=r"targets .*rows \[3\]"):
+        GPModel.from_data(X, Y, initial_log_hyp(X, np.zeros_like(Y)))
+
+
+@pytest.mark.parametrize(
+    "X, Y, H, match",
+    [
+        (np.zeros((5, 2)), np.zeros((4, 1)), None, "number of points"),
+        (np.zeros((1, 2)), np.zeros((1, 1)), None, "at least 2"),
+        (np.zeros(5), np.zeros((5, 1)), None, r"\(n, D\)"),
+        (np.arange(10.0).reshape(5, 2), np.zeros((5, 1)), np.zeros((3, 1)), "log_hyp"),
+    ],
+)
+def test_bad_shapes_raise_data_error(X, Y, H, match):
+    with pytest.raises(DataError, match=match):
+        fit_gp(X, Y, init_log_hyp=H)
+
+
+def test_near_duplicate_inputs_with_tiny_noise_warn_and_stay_finite():
+    X = np.array([[0.0], [1e-9], [1.0], [1.0 + 1e-10], [2.0]])
+    y = np.array([0.0, 0.0, 1.0, 1.0, 0.5])
+    H = np.array([[0.0], [0.0], [np.log(1e-9)]])
+    with pytest.warns(JitterWarning, match="output 0"):
+        model = GPModel.from_data(X, y, H)
+    assert model.posterior.jitter[0] > 0
+    mean, var = model.predict(np.linspace(-1, 3, 9)[:, None])
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var))
+    # the jittered model still interpolates the (consistent) duplicated targets
+    assert mean[4, 0] == pytest.approx(1.0, abs=1e-3)
+    assert abs(var[4, 0]) < 1e-3
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("max_iter", 0),
+        ("max_iter", 2.5),
+        ("tol", -1.0),
+        ("snr_max", 1.0),
+        ("ls_max", 0.5),
+        ("penalty_power", 3),
+        ("noise_floor", 0.0),
+        ("restarts", -1),
+        ("restart_scale", float("nan")),
+        ("max_points", 1),
+        ("seed", -3),
+        ("verbose", 1),
+    ],
+)
+def test_bad_options_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"GPFitOptions.{field}"):
+        GPFitOptions(**{field: value})
+
+
+def test_options_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        GPFitOptions().max_iter = 3
+
+
+# ------------------------------------------------------------------------ prediction
+def test_predict_matches_slow_reference(fitted):
+    X, Y, model = fitted
+    rng = np.random.default_rng(8)
+    Xq = rng.uniform(-2.5, 2.5, size=(5, 2))
+    mean_b, var_b = model.predict(Xq)
+    for i, x in enumerate(Xq):
+        rm, rv = ref_predict(X, Y, model.log_hyp, x)
+        m1, v1 = model.predict(x)
+        np.testing.assert_allclose(m1, rm, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(v1, rv, rtol=1e-6, atol=1e-10)
+        np.testing.assert_allclose(mean_b[i], m1, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(var_b[i], v1, rtol=1e-8, atol=1e-10)  # alpha^2 ~ 1 cancels
+    _, vn = model.predict(Xq, include_noise=True)
+    np.testing.assert_allclose(vn - var_b, np.exp(2 * model.log_hyp[-1])[None, :].repeat(5, 0))
+
+
+def test_predict_function_numeric_sx_mx_agree(fitted):
+    _, _, model = fitted
+    F = model.predict_function
+    assert F is model.predict_function  # built once
+    x = np.array([0.3, -1.1])
+    num = [np.array(v).ravel() for v in F(x)]
+    for sym in (ca.SX, ca.MX):
+        xs = sym.sym("x", 2)
+        mean, var = F(xs)
+        assert isinstance(mean, sym)
+        out = ca.Function("g", [xs], [mean, var])(x)
+        for a, b in zip(out, num, strict=True):
+            np.testing.assert_allclose(np.array(a).ravel(), b, rtol=1e-12, atol=1e-14)
+
+
+def test_predict_function_save_load_round_trip(fitted, tmp_path):
+    _, _, model = fitted
+    path = str(tmp_path / "gp_predict.casadi")
+    model.predict_function.save(path)
+    G = ca.Function.load(path)
+    x = np.array([-0.7, 0.4])
+    for a, b in zip(G(x), model.predict_function(x), strict=True):
+        np.testing.assert_array_equal(np.array(a), np.array(b))
+
+
+def test_new_data_gives_new_model_and_old_predictions_are_unchanged(fitted):
+    X, Y, model = fitted
+    x = np.array([0.5, 0.5])
+    before = model.predict(x)
+    fn_before = model.predict_function
+    X2, Y2 = X.copy(), Y.copy()
+    Y2[:, 0] += 1.0
+    other = GPModel.from_data(X2, Y2, model.log_hyp)
+    assert not np.allclose(other.predict(x)[0], before[0])
+    after = model.predict(x)
+    np.testing.assert_array_equal(after[0], before[0])
+    np.testing.assert_array_equal(after[1], before[1])
+    assert model.predict_function is fn_before
+    # the model holds read-only copies: neither the caller's arrays nor its own can change it
+    X2[:] = 0.0
+    np.testing.assert_array_equal(other.predict(x)[0], GPModel.from_data(
+        X, Y2, model.log_hyp).predict(x)[0])
+    with pytest.raises(ValueError):
+        model.inputs[0, 0] = 9.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        model.log_hyp = np.zeros_like(model.log_hyp)
+
+
+def test_zero_variance_moments_equal_predict(fitted):
+    _, _, model = fitted
+    x = np.array([0.2, -0.6])
+    mean, var = model.predict(x)
+    M, S, V = model.moments(x, np.zeros((2, 2)))
+    np.testing.assert_allclose(M, mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.diag(S), var, rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(S - np.diag(np.diag(S)), 0.0, atol=1e-10)
+    # V = inv(s) cov[x, f] tends to the Jacobian of the mean (Stein's lemma)
+    xs = ca.MX.sym("x", 2)
+    J = ca.Function("J", [xs], [ca.jacobian(model.predict_function(xs)[0], xs)])(x)
+    np.testing.assert_allclose(V, np.array(J).T, rtol=1e-8, atol=1e-10)
+    M2, S2, _ = model.moments(x, np.zeros((2, 2)), model_uncertainty=False)
+    np.testing.assert_allclose(M2, mean, rtol=1e-10, atol=1e-12)
+
+
+def test_moments_numeric_sx_mx_agree(fitted):
+    _, _, model = fitted
+    m = np.array([0.1, 0.3])
+    s = np.array([[0.2, 0.05], [0.05, 0.1]])
+    num = model.moments(m, s)
+    for sym in (ca.SX, ca.MX):
+        ms, ss = sym.sym("m", 2), sym.sym("s", 2, 2)
+        out = model.moments(ms, ss)
+        assert isinstance(out[0], sym)
+        vals = ca.Function("g", [ms, ss], list(out))(m, s)
+        for a, b in zip(vals, num, strict=True):
+            np.testing.assert_allclose(np.array(a).reshape(b.shape), b, rtol=1e-9, atol=1e-12)
+
+
+def test_lml_snr_and_sizes(fitted):
+    X, Y, model = fitted
+    per = model.log_marginal_likelihood()
+    for a in range(2):
+        assert per[a] == pytest.approx(lml_and_gradient(X, Y[:, a], model.log_hyp[:, a])[0])
+    assert model.log_marginal_likelihood(total=True) == pytest.approx(per.sum())
+    np.testing.assert_allclose(model.signal_to_noise,
+                               np.exp(model.log_hyp[2] - model.log_hyp[3]))
+    assert (model.n_points, model.input_dim, model.output_dim) == (40, 2, 2)
+    assert GPModel.from_data(X, Y, model.log_hyp).fit_status == ("not fitted",) * 2
