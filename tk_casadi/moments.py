@@ -80,12 +80,13 @@ def _col_plus_row(c, r):
 
 
 def _out(numeric: bool, *xs):
+    """NumPy arrays for numeric calls: the first output (a mean) flattened to 1-D, the
+    others kept as matrices, so that (1, 1) covariances and (D, 1) ``V``/``C`` keep their
+    documented shapes."""
     if not numeric:
         return xs
-    res = []
-    for x in xs:
-        a = np.array(ca.DM(x), dtype=float)
-        res.append(a.reshape(-1) if a.shape[1] == 1 else a)
+    res = [np.array(ca.DM(x), dtype=float) for x in xs]
+    res[0] = res[0].reshape(-1)
     return tuple(res)
 
 
@@ -279,7 +280,7 @@ def squash_moments(m, v, u_max):
     M : (F,), S : (F, F), C : (F, F) = ``inv(v) cov[x, u]``
     """
     kind = _symbolic_type(m, v, u_max)
-    F = int(np.prod(m.shape)) if hasattr(m, "shape") else 1
+    F = m.numel() if isinstance(m, _Sym) else int(np.size(m))
     mc = _arg("m", m, (F, 1))
     vc = _arg("v", v, (F, F))
     if isinstance(u_max, _Sym):
