@@ -1,0 +1,548 @@
+"""Tests of :mod:`tk_casadi.moments`: exact moment matching through GPs, squash, trig, reward.
+
+Checked three ways (as GPflow's uncertain-conditional tests do) plus properties:
+
+* against the slow loop-based NumPy references in :mod:`tests.tk_casadi.reference`, which
+  follow MATLAB PILCO's ``gp0``/``gp2``/``gSat``/``gTrig``/``lossSat`` literally:
+  ``rtol = 1e-8`` with an absolute floor of ``1e-10`` times the largest entry (both sides are
+  double precision evaluations of the same closed forms; the observed agreement is ~1e-14,
+  so 1e-8 leaves room for the conditioning of ``K + sigma^2 I`` without hiding any formula
+  error, which shows up at O(1));
+* against Monte-Carlo with 2e5 samples, to within 5 standard errors estimated from the
+  samples themselves;
+* at zero input variance, against the deterministic prediction computed with NumPy here;
+* covariances symmetric positive semi-definite (hypothesis);
+* CasADi Jacobians against central finite differences; numbers == SX == MX; save/load.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.tk_casadi.reference import (
+    gp_moments_ref,
+    gp_predict_ref,
+    saturating_cost_moments_ref,
+    squash_moments_ref,
+    trig_moments_ref,
+)
+from tk_casadi.errors import DataError
+from tk_casadi.moments import (
+    GP2_JITTER,
+    gp_moments,
+    saturating_cost_moments,
+    squash_moments,
+    trig_moments,
+)
+
+RTOL_REF = 1e-8
+MC_SAMPLES = 200_000
+MC_NSE = 5.0
+
+
+# ----------------------------------------------------------------------------- cases
+def random_cov(rng: np.random.Generator, D: int, scale: float = 0.2) -> np.ndarray:
+    """A random correlated (D, D) covariance with eigenvalues roughly ``scale * [0.2, 3]``."""
+    A = rng.normal(size=(D, D))
+    return scale * (A @ A.T / D + 0.2 * np.eye(D))
+
+
+def gp_case(seed: int, n: int, D: int, E: int):
+    """Training data, hyper-parameters and an input distribution for E GPs on D inputs."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, D))
+    Y = np.sin(X @ rng.normal(size=(D, E))) + 0.1 * rng.normal(size=(n, E))
+    H = np.vstack([
+        rng.uniform(-0.3, 0.5, size=(D, E)),  # log length-scales
+        rng.uniform(-0.5, 0.5, size=(1, E)),  # log alpha
+        rng.uniform(np.log(0.05), np.log(0.3), size=(1, E)),  # log sigma_noise
+    ])
+    m = 0.5 * rng.normal(size=D)
+    s = random_cov(rng, D)
+    return X, Y, H, m, s
+
+
+def assert_close_ref(actual, expected, rtol: float = RTOL_REF):
+    actual, expected = np.asarray(actual, float), np.asarray(expected, float)
+    assert actual.shape == expected.shape
+    scale = max(float(np.max(np.abs(expected), initial=0.0)), 1e-300)
+    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=1e-10 * scale)
+
+
+def assert_mc(predicted, per_sample: np.ndarray, what: str):
+    """``predicted`` equals the mean of ``per_sample`` (N, ...) within MC_NSE std errors."""
+    predicted = np.asarray(predicted, float)
+    est = per_sample.mean(axis=0)
+    se = per_sample.std(axis=0, ddof=1) / np.sqrt(per_sample.shape[0])
+    assert np.all(se > 0), f"{what}: degenerate samples"
+    err = np.abs(predicted - est)
+    assert np.all(err <= MC_NSE * se), (
+        f"{what}: predicted {predicted}, Monte-Carlo {est} +- {se} (errors {err / se} se)"
+    )
+
+
+def products(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Per-sample centred products (N, p, q) whose mean is the sample cross-covariance."""
+    Ac, Bc = A - A.mean(0), B - B.mean(0)
+    return Ac[:, :, None] * Bc[:, None, :]
+
+
+def mean_function(X, Y, H, Xq):
+    """NumPy GP posterior mean (N, E) and latent variance (N, E) at query points Xq (N, D)."""
+    n, D = X.shape
+    E = Y.shape[1]
+    mean = np.empty((Xq.shape[0], E))
+    var = np.empty((Xq.shape[0], E))
+    for a in range(E):
+        il = np.exp(-H[:D, a])
+        sf2 = np.exp(2 * H[D, a])
+        K = sf2 * np.exp(-0.5 * (((X[:, None, :] - X[None, :, :]) * il) ** 2).sum(-1))
+        K += np.exp(2 * H[D + 1, a]) * np.eye(n)
+        iK = np.linalg.inv(K)
+        kq = sf2 * np.exp(-0.5 * (((Xq[:, None, :] - X[None, :, :]) * il) ** 2).sum(-1))
+        mean[:, a] = kq @ np.linalg.solve(K, Y[:, a])
+        var[:, a] = sf2 - np.einsum("ij,jk,ik->i", kq, iK, kq)
+    return mean, var
+
+
+def squash(x, u_max):
+    return u_max * (9 * np.sin(x) + np.sin(3 * x)) / 8
+
+
+GP_SIZES = [(10, 1, 1), (15, 3, 2), (12, 2, 3), (8, 4, 1), (20, 1, 2)]
+
+
+# ------------------------------------------------------------------ vs the reference
+@pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
+@pytest.mark.parametrize("n,D,E", GP_SIZES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gp_moments_match_reference(seed, n, D, E, model_uncertainty):
+    X, Y, H, m, s = gp_case(seed, n, D, E)
+    got = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+    want = gp_moments_ref(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+    assert [g.shape for g in got] == [(E,), (E, E), (D, E)]
+    for g, w in zip(got, want, strict=True):
+        assert_close_ref(g, w)
+
+
+@pytest.mark.parametrize("F,u_max", [(1, 2.5), (2, 1.0), (3, np.array([1.0, 4.0, 0.3]))])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_squash_moments_match_reference(seed, F, u_max):
+    rng = np.random.default_rng(100 + seed)
+    m = rng.normal(size=F)
+    v = random_cov(rng, F, scale=0.5)
+    got = squash_moments(m, v, u_max)
+    want = squash_moments_ref(m, v, u_max)
+    assert [g.shape for g in got] == [(F,), (F, F), (F, F)]
+    for g, w in zip(got, want, strict=True):
+        assert_close_ref(g, w)
+
+
+TRIG_CASES = [(1, [0]), (3, [0, 2]), (4, [1, 2, 3]), (3, [2, 0]), (5, [4])]
+
+
+@pytest.mark.parametrize("D,angles", TRIG_CASES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_trig_moments_match_reference(seed, D, angles):
+    rng = np.random.default_rng(200 + seed)
+    m = 2.0 * rng.normal(size=D)
+    v = random_cov(rng, D, scale=0.5)
+    got = trig_moments(m, v, angles)
+    want = trig_moments_ref(m, v, angles)
+    A = len(angles)
+    assert [g.shape for g in got] == [(2 * A,), (2 * A, 2 * A), (D, 2 * A)]
+    for g, w in zip(got, want, strict=True):
+        assert_close_ref(g, w)
+
+
+@pytest.mark.parametrize("D", [1, 2, 4])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_saturating_cost_moments_match_reference(seed, D):
+    rng = np.random.default_rng(300 + seed)
+    m = rng.normal(size=D)
+    s = random_cov(rng, D, scale=0.3)
+    z = rng.normal(size=D)
+    B = rng.normal(size=(D, D))
+    W = B @ B.T / D + 0.5 * np.eye(D)
+    L, S = saturating_cost_moments(m, s, z, W)
+    L_ref, S_ref = saturating_cost_moments_ref(m, s, z, W)
+    assert isinstance(L, float) and isinstance(S, float)
+    assert_close_ref(L, L_ref)
+    assert_close_ref(S, S_ref)
+
+
+def test_saturating_cost_variance_clamped_like_lossSat():
+    # at the target with no spread the variance is exactly 0 (lossSat's 1e-12 clamp)
+    D = 2
+    L, S = saturating_cost_moments(np.ones(D), 1e-9 * np.eye(D), np.ones(D), np.eye(D))
+    assert (L, S) == pytest.approx(saturating_cost_moments_ref(
+        np.ones(D), 1e-9 * np.eye(D), np.ones(D), np.eye(D)), rel=1e-8, abs=1e-14)
+    assert S == 0.0
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda m, s: squash_moments(m, s, [1.0, 2.0]),
+        lambda m, s: trig_moments(m, s, [1]),
+        lambda m, s: saturating_cost_moments(m, s, [0.1, 0.2], np.eye(2)),
+        lambda m, s: gp_moments(np.eye(3, 2), np.ones((3, 1)), np.zeros((4, 1)), m, s),
+    ],
+    ids=["squash", "trig", "cost", "gp"],
+)
+def test_lists_and_columns_are_accepted(call):
+    """PILCO passes means as D x 1 columns; lists must work as well as 1-D arrays."""
+    m = [0.3, -0.2]
+    s = [[0.2, 0.05], [0.05, 0.1]]
+    want = call(np.array(m), np.array(s))
+    for mm in (m, np.array(m)[:, None]):
+        got = call(mm, s)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
+# --------------------------------------------------------------------- Monte-Carlo
+@pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
+def test_gp_moments_monte_carlo(model_uncertainty):
+    X, Y, H, m, s = gp_case(7, 15, 2, 2)
+    M, S, V = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+    rng = np.random.default_rng(17)
+    x = rng.multivariate_normal(m, s, size=MC_SAMPLES)
+    f, latent_var = mean_function(X, Y, H, x)
+    assert_mc(M, f, "mean")
+    # law of total variance: Var f = Var E[f|x] + E Var[f|x]; independent GPs add no
+    # posterior term to off-diagonal covariances
+    per_sample = products(f, f)
+    if model_uncertainty:
+        idx = np.arange(f.shape[1])
+        per_sample[:, idx, idx] += latent_var
+        S_mean_fn = S
+    else:
+        S_mean_fn = S - GP2_JITTER * np.eye(S.shape[0])
+    assert_mc(S_mean_fn, per_sample, "covariance")
+    # cov[x, f] = s V
+    assert_mc(s @ V, products(x, f), "input-output covariance")
+
+
+@pytest.mark.parametrize("F,u_max", [(1, 2.0), (2, np.array([1.0, 3.0]))])
+def test_squash_moments_monte_carlo(F, u_max):
+    rng = np.random.default_rng(40 + F)
+    m = rng.normal(size=F)
+    v = random_cov(rng, F, scale=0.8)
+    M, S, C = squash_moments(m, v, u_max)
+    x = rng.multivariate_normal(m, v, size=MC_SAMPLES)
+    u = squash(x, u_max)
+    assert_mc(M, u, "mean")
+    assert_mc(S, products(u, u), "covariance")
+    assert_mc(v @ C, products(x, u), "input-output covariance")
+
+
+@pytest.mark.parametrize("D,angles", [(1, [0]), (3, [0, 2])])
+def test_trig_moments_monte_carlo(D, angles):
+    rng = np.random.default_rng(50 + D)
+    m = rng.normal(size=D)
+    v = random_cov(rng, D, scale=0.8)
+    M, V, C = trig_moments(m, v, angles)
+    x = rng.multivariate_normal(m, v, size=MC_SAMPLES)
+    y = np.stack([g(x[:, i]) for i in angles for g in (np.sin, np.cos)], axis=1)
+    assert_mc(M, y, "mean")
+    assert_mc(V, products(y, y), "covariance")
+    assert_mc(v @ C, products(x, y), "input-output covariance")
+
+
+@pytest.mark.parametrize("D", [1, 3])
+def test_saturating_cost_monte_carlo(D):
+    rng = np.random.default_rng(60 + D)
+    m = rng.normal(size=D)
+    s = random_cov(rng, D, scale=0.5)
+    z = m + 0.5 * rng.normal(size=D)
+    W = np.diag(rng.uniform(0.5, 2.0, size=D))
+    L, S = saturating_cost_moments(m, s, z, W)
+    x = rng.multivariate_normal(m, s, size=MC_SAMPLES)
+    c = 1 - np.exp(-0.5 * np.einsum("ni,ij,nj->n", x - z, W, x - z))
+    assert_mc(L, c, "mean")
+    assert_mc(S, (c - c.mean()) ** 2, "variance")
+
+
+# --------------------------------------------------------------- zero input variance
+@pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
+@pytest.mark.parametrize("n,D,E", [(10, 1, 1), (15, 3, 2)])
+def test_gp_zero_input_variance_is_plain_prediction(n, D, E, model_uncertainty):
+    X, Y, H, m, _ = gp_case(3, n, D, E)
+    M, S, V = gp_moments(X, Y, H, m, np.zeros((D, D)), model_uncertainty=model_uncertainty)
+    mean, var = mean_function(X, Y, H, m[None, :])
+    np.testing.assert_allclose(M, mean[0], rtol=1e-10, atol=1e-12)
+    expected_S = np.diag(var[0]) if model_uncertainty else GP2_JITTER * np.eye(E)
+    np.testing.assert_allclose(S, expected_S, rtol=1e-8, atol=1e-12)
+    # V = inv(s) cov[x, f] -> E[grad f] (Stein), the gradient of the mean function at m
+    grad = np.empty((D, E))
+    for a in range(E):
+        il2 = np.exp(-2 * H[:D, a])
+        k = np.exp(2 * H[D, a] - 0.5 * (((X - m) ** 2) * il2).sum(1))
+        beta = np.linalg.solve(
+            np.exp(2 * H[D, a]) * np.exp(-0.5 * (((X[:, None] - X[None]) ** 2) * il2).sum(-1))
+            + np.exp(2 * H[D + 1, a]) * np.eye(n),
+            Y[:, a],
+        )
+        grad[:, a] = il2 * ((X - m) * (k * beta)[:, None]).sum(0)
+    np.testing.assert_allclose(V, grad, rtol=1e-10, atol=1e-12)
+    # the reference's deterministic predictor agrees too
+    ref_mean, ref_var = gp_predict_ref(X, Y, H, m)
+    np.testing.assert_allclose(ref_mean, mean[0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(ref_var, var[0], rtol=1e-8, atol=1e-12)
+
+
+def test_squash_trig_cost_zero_input_variance_are_plain_functions():
+    m = np.array([0.4, -1.3, 2.0])
+    zero = np.zeros((3, 3))
+    u_max = np.array([1.0, 2.0, 0.5])
+    M, S, C = squash_moments(m, zero, u_max)
+    np.testing.assert_allclose(M, squash(m, u_max), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(S, 0.0, atol=1e-15)
+    dsquash = u_max * (9 * np.cos(m) + 3 * np.cos(3 * m)) / 8
+    np.testing.assert_allclose(C, np.diag(dsquash), rtol=1e-12, atol=1e-15)
+
+    M, V, C = trig_moments(m, zero, [0, 2])
+    np.testing.assert_allclose(M, [np.sin(m[0]), np.cos(m[0]), np.sin(m[2]), np.cos(m[2])],
+                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(V, 0.0, atol=1e-15)
+    C_expected = np.zeros((3, 4))
+    C_expected[0, :2] = [np.cos(m[0]), -np.sin(m[0])]
+    C_expected[2, 2:] = [np.cos(m[2]), -np.sin(m[2])]
+    np.testing.assert_allclose(C, C_expected, rtol=1e-12, atol=1e-15)
+
+    z = np.array([0.1, 0.2, 0.3])
+    W = np.diag([1.0, 2.0, 3.0])
+    L, S = saturating_cost_moments(m, zero, z, W)
+    assert L == pytest.approx(1 - np.exp(-0.5 * (m - z) @ W @ (m - z)), rel=1e-12)
+    assert S == 0.0
+
+
+# ----------------------------------------------------------------- PSD (hypothesis)
+def assert_sym_psd(A: np.ndarray, what: str):
+    np.testing.assert_allclose(A, A.T, rtol=1e-12, atol=1e-15 * np.max(np.abs(A)))
+    lo = np.linalg.eigvalsh((A + A.T) / 2).min()
+    assert lo >= -1e-9 * max(1.0, np.max(np.abs(A))), f"{what}: min eigenvalue {lo}"
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, database=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(2, 10),
+    D=st.integers(1, 3),
+    E=st.integers(1, 3),
+    model_uncertainty=st.booleans(),
+    s_scale=st.floats(1e-3, 3.0),
+)
+def test_gp_covariances_symmetric_psd(seed, n, D, E, model_uncertainty, s_scale):
+    X, Y, H, m, _ = gp_case(seed, n, D, E)
+    s = random_cov(np.random.default_rng(seed + 1), D, scale=s_scale)
+    M, S, V = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+    assert_sym_psd(S, "S")
+    sV = s @ V
+    assert_sym_psd(np.block([[s, sV], [sV.T, S]]), "joint covariance of (x, f)")
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, database=None)
+@given(seed=st.integers(0, 2**31 - 1), D=st.integers(1, 4), v_scale=st.floats(1e-3, 5.0))
+def test_squash_and_trig_covariances_symmetric_psd(seed, D, v_scale):
+    rng = np.random.default_rng(seed)
+    m = 2 * rng.normal(size=D)
+    v = random_cov(rng, D, scale=v_scale)
+    M, S, C = squash_moments(m, v, rng.uniform(0.5, 3.0, size=D))
+    assert_sym_psd(S, "squash S")
+    assert_sym_psd(np.block([[v, v @ C], [(v @ C).T, S]]), "joint of (x, u)")
+    angles = sorted(rng.choice(D, size=rng.integers(1, D + 1), replace=False).tolist())
+    M, V, C = trig_moments(m, v, angles)
+    assert_sym_psd(V, "trig V")
+    assert_sym_psd(np.block([[v, v @ C], [(v @ C).T, V]]), "joint of (x, trig x)")
+
+
+# ------------------------------------------------------------ gradients vs FD
+def _flat(outs) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(o, float), order="F") for o in outs])
+
+
+def _check_jacobian(numeric, symbolic, m0, s0, h=1e-5):
+    """CasADi Jacobian of ``symbolic(m, s)`` (MX) vs central FD of ``numeric(m, s)``.
+
+    ``s`` is treated as symmetric: its (i, j) and (j, i) entries move together, so the FD
+    derivative is compared with the sum of the two partial derivatives.
+    """
+    D = m0.size
+    m = ca.MX.sym("m", D)
+    s = ca.MX.sym("s", D, D)
+    y = ca.vertcat(*[ca.vec(o) for o in symbolic(m, s)])
+    J_fun = ca.Function("J", [m, s], [y, ca.jacobian(y, ca.vertcat(m, ca.vec(s)))])
+    y0, J = (np.array(a) for a in J_fun(m0, s0))
+    np.testing.assert_allclose(y0.ravel(), _flat(numeric(m0, s0)), rtol=1e-12, atol=1e-14)
+    scale = max(1.0, np.max(np.abs(J)))
+    for i in range(D):
+        e = np.zeros(D)
+        e[i] = h
+        fd = (_flat(numeric(m0 + e, s0)) - _flat(numeric(m0 - e, s0))) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, rtol=1e-6, atol=1e-7 * scale)
+    for i in range(D):
+        for j in range(i + 1):
+            E_ = np.zeros((D, D))
+            E_[i, j] = E_[j, i] = h
+            fd = (_flat(numeric(m0, s0 + E_)) - _flat(numeric(m0, s0 - E_))) / (2 * h)
+            cols = {D + i + j * D, D + j + i * D}  # column-major vec(s)
+            ad = sum(J[:, c] for c in cols)
+            np.testing.assert_allclose(ad, fd, rtol=1e-6, atol=1e-7 * scale)
+
+
+@pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
+@pytest.mark.parametrize("D,E", [(1, 1), (3, 2)])
+def test_gp_gradients_match_finite_differences(D, E, model_uncertainty):
+    X, Y, H, m, s = gp_case(11, 8, D, E)
+
+    def f(mm, ss):
+        return gp_moments(X, Y, H, mm, ss, model_uncertainty=model_uncertainty)
+
+    _check_jacobian(f, f, m, s)
+
+
+@pytest.mark.parametrize("which", ["squash", "trig", "cost"])
+def test_other_gradients_match_finite_differences(which):
+    rng = np.random.default_rng(5)
+    D = 3
+    m0 = rng.normal(size=D)
+    s0 = random_cov(rng, D, scale=0.5)
+    z, W = rng.normal(size=D), np.diag([1.0, 0.5, 2.0])
+    f = {
+        "squash": lambda mm, ss: squash_moments(mm, ss, np.array([1.0, 2.0, 0.5])),
+        "trig": lambda mm, ss: trig_moments(mm, ss, [0, 2]),
+        "cost": lambda mm, ss: saturating_cost_moments(mm, ss, z, W),
+    }[which]
+    _check_jacobian(f, f, m0, s0)
+
+
+# ------------------------------------------------------- numbers == SX == MX, save/load
+CALLS = {
+    "gp0": lambda X, Y, H, m, s: gp_moments(X, Y, H, m, s, model_uncertainty=True),
+    "gp2": lambda X, Y, H, m, s: gp_moments(X, Y, H, m, s, model_uncertainty=False),
+    "squash": lambda X, Y, H, m, s: squash_moments(m, s, 1.5),
+    "trig": lambda X, Y, H, m, s: trig_moments(m, s, [0, 2]),
+    "cost": lambda X, Y, H, m, s: saturating_cost_moments(m, s, np.ones(3), np.eye(3)),
+}
+
+
+@pytest.mark.parametrize("sym", [ca.SX, ca.MX], ids=["SX", "MX"])
+@pytest.mark.parametrize("which", list(CALLS))
+def test_numbers_sx_mx_agree(which, sym):
+    X, Y, H, m0, s0 = gp_case(21, 10, 3, 2)
+    call = CALLS[which]
+    want = call(X, Y, H, m0, s0)
+    m, s = sym.sym("m", 3), sym.sym("s", 3, 3)
+    outs = call(X, Y, H, m, s)
+    assert all(isinstance(o, sym) for o in outs)
+    got = ca.Function("f", [m, s], list(outs))(m0, s0)
+    got = got if isinstance(got, tuple) else (got,)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(np.array(g).reshape(np.shape(w)), w, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
+@pytest.mark.parametrize("sym", [ca.SX, ca.MX], ids=["SX", "MX"])
+def test_symbolic_training_data_agrees(sym, model_uncertainty):
+    n, D, E = 5, 2, 2
+    X0, Y0, H0, m0, s0 = gp_case(31, n, D, E)
+    want = gp_moments(X0, Y0, H0, m0, s0, model_uncertainty=model_uncertainty)
+    X, Y, H = sym.sym("X", n, D), sym.sym("Y", n, E), sym.sym("H", D + 2, E)
+    m, s = sym.sym("m", D), sym.sym("s", D, D)
+    outs = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+    got = ca.Function("f", [X, Y, H, m, s], list(outs))(X0, Y0, H0, m0, s0)
+    for g, w in zip(got, want, strict=True):
+        # the symbolic path inverts K directly instead of by Cholesky
+        np.testing.assert_allclose(np.array(g).reshape(w.shape), w, rtol=1e-9, atol=1e-12)
+
+
+def test_function_save_load_round_trip(tmp_path):
+    X, Y, H, m0, s0 = gp_case(41, 12, 3, 2)
+    m, s = ca.MX.sym("m", 3), ca.MX.sym("s", 3, 3)
+    f = ca.Function("gp", [m, s], list(gp_moments(X, Y, H, m, s)))
+    path = str(tmp_path / "gp.casadi")
+    f.save(path)
+    g = ca.Function.load(path)
+    for a, b in zip(f(m0, s0), g(m0, s0), strict=True):
+        np.testing.assert_array_equal(np.array(a), np.array(b))
+    want = gp_moments(X, Y, H, m0, s0)
+    for a, w in zip(g(m0, s0), want, strict=True):
+        np.testing.assert_allclose(np.array(a).reshape(w.shape), w, rtol=1e-12, atol=1e-14)
+
+
+# ---------------------------------------------------------------------- stale cache
+def test_changed_data_changes_prediction_and_back():
+    X, Y, H, m, s = gp_case(51, 12, 2, 2)
+    before = gp_moments(X, Y, H, m, s)
+    Y2 = Y.copy()
+    Y2[4, 1] += 1.0
+    changed = gp_moments(X, Y2, H, m, s)
+    assert not np.allclose(changed[0], before[0], rtol=1e-6, atol=0)
+    for c, w in zip(changed, gp_moments_ref(X, Y2, H, m, s), strict=True):
+        assert_close_ref(c, w)
+    again = gp_moments(X, Y, H, m, s)
+    for a, b in zip(again, before, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# ----------------------------------------------------------------------- bad input
+def test_nan_target_raises_data_error_naming_the_row():
+    X, Y, H, m, s = gp_case(61, 8, 2, 2)
+    Y[5, 1] = np.nan
+    with pytest.raises(DataError, match=r"targets.*rows \[5\]"):
+        gp_moments(X, Y, H, m, s)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"X": np.zeros((8, 2, 1))},  # inputs not a matrix
+        {"Y": np.zeros((7, 2))},  # targets with a different number of points
+        {"H": np.zeros((3, 2))},  # log_hyp not (D+2, E)
+        {"m": np.zeros(3)},  # mean of the wrong length
+        {"s": np.eye(3)},  # covariance of the wrong size
+    ],
+    ids=["inputs", "targets", "log_hyp", "m", "s"],
+)
+def test_wrong_shapes_raise_data_error(bad):
+    X, Y, H, m, s = gp_case(71, 8, 2, 2)
+    args = {"X": X, "Y": Y, "H": H, "m": m, "s": s} | bad
+    with pytest.raises(DataError):
+        gp_moments(args["X"], args["Y"], args["H"], args["m"], args["s"])
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: squash_moments(np.zeros(2), np.eye(3), 1.0),
+        lambda: trig_moments(np.zeros(2), np.eye(2), [2]),
+        lambda: trig_moments(np.zeros(2), np.eye(3), [0]),
+        lambda: saturating_cost_moments(np.zeros(2), np.eye(2), np.zeros(3), np.eye(2)),
+        lambda: squash_moments(np.array([0.0, np.nan]), np.eye(2), 1.0),
+    ],
+    ids=["squash-v", "trig-index", "trig-v", "cost-target", "squash-nan"],
+)
+def test_other_bad_input_raises_data_error(call):
+    with pytest.raises(DataError):
+        call()
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda m, s: gp_moments(np.eye(3, 2), np.ones((3, 1)), np.zeros((4, 1)), m, s),
+        lambda m, s: squash_moments(m, s, 1.0),
+        lambda m, s: trig_moments(m, s, [0]),
+        lambda m, s: saturating_cost_moments(m, s, np.zeros(2), np.eye(2)),
+    ],
+    ids=["gp", "squash", "trig", "cost"],
+)
+def test_mixing_sx_and_mx_raises_type_error(call):
+    with pytest.raises(TypeError):
+        call(ca.SX.sym("m", 2), ca.MX.sym("s", 2, 2))
