@@ -32,6 +32,7 @@ from tk_casadi.kernel import check_training_data, posterior
 
 __all__ = [
     "GP2_JITTER",
+    "pair_weights",
     "gp_moments",
     "gp_moments_graph",
     "saturating_cost_moments",
@@ -95,7 +96,25 @@ def _out_scalar(numeric: bool, *xs):
 
 
 # ----------------------------------------------------------------------- GP moments
-def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True):
+def pair_weights(beta: np.ndarray, iK: np.ndarray | None, model_uncertainty: bool) -> dict:
+    """Data-only weights ``W_ab = beta_a beta_b^T - delta_ab iK_a`` for ``b <= a``.
+
+    With them, ``S_ab = |R|^-1/2 sum_ij W_ab,ij Q_ab,ij`` (before centring), which is what
+    the compiled pair kernel of :mod:`tk_casadi.fastkernel` evaluates.
+    """
+    E = beta.shape[1]
+    out = {}
+    for a in range(E):
+        for b in range(a + 1):
+            W = np.outer(beta[:, a], beta[:, b])
+            if a == b and model_uncertainty:
+                W = W - iK[a]
+            out[a, b] = W
+    return out
+
+
+def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
+                     pair_kernel=None, weights: dict | None = None):
     """Moment-matching graph of E independent SE-ARD GPs at ``x ~ N(m, s)``.
 
     The data-only quantities are passed in (numbers become constants of the graph,
@@ -114,6 +133,10 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True)
         True adds the GP's posterior variance (PILCO ``gp0``); False predicts with the
         posterior mean function only, plus PILCO ``gp2``'s diagonal jitter
         :data:`GP2_JITTER`.
+    pair_kernel : callable ``(A, B, u, w, W) -> sum_ij W_ij exp(u_i + w_j + (A B^T)_ij)``,
+        optional; e.g. :func:`tk_casadi.fastkernel.pair_kernel`. When given, ``weights``
+        (from :func:`pair_weights`) must be too, and the O(n^2) part of ``S`` goes through
+        it instead of n x n MX operations. The result is the same to rounding.
 
     Returns
     -------
@@ -152,15 +175,18 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True)
             aQ = ca.mtimes(ia, Qm)
             u = k_list[a] + ca.sum2(aQ * ia)
             w = k_list[b] + ca.sum2(ca.mtimes(ib, Qm) * ib)
-            # log Q = u 1^T + 1 w^T + 2 ia Qm ib^T, as one product with inner size D + 2
-            logQ = ca.mtimes(ca.horzcat(2 * aQ, u, ones), ca.horzcat(ib, ones, w).T)
-            Q = ca.exp(logQ)
-            sab = tR * ca.bilin(Q, beta[:, a], beta[:, b])
+            if pair_kernel is not None:
+                # log Q = u 1^T + 1 w^T + 2 ia Qm ib^T, reduced against W_ab in one pass
+                sab = tR * pair_kernel(2 * aQ, ib, u, w, ca.DM(weights[a, b]))
+            else:
+                # log Q as one product with inner size D + 2
+                logQ = ca.mtimes(ca.horzcat(2 * aQ, u, ones), ca.horzcat(ib, ones, w).T)
+                Q = ca.exp(logQ)
+                sab = tR * ca.bilin(Q, beta[:, a], beta[:, b])
+                if a == b and model_uncertainty:
+                    sab = sab - tR * ca.dot(iK[a], Q)
             if a == b:
-                if model_uncertainty:
-                    sab = sab - tR * ca.dot(iK[a], Q) + ca.exp(2 * log_hyp[D, a])
-                else:
-                    sab = sab + GP2_JITTER
+                sab = sab + (ca.exp(2 * log_hyp[D, a]) if model_uncertainty else GP2_JITTER)
             S[a][b] = sab
             S[b][a] = sab
     S = ca.vertcat(*[ca.horzcat(*row) for row in S]) - ca.mtimes(M, M.T)

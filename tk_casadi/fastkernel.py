@@ -1,0 +1,308 @@
+"""A fused, compiled kernel for the O(n^2) part of exact moment matching.
+
+The predictive covariance of a GP at an uncertain input needs, for every pair of outputs,
+
+    s = sum_ij W_ij exp(u_i + w_j + (A B^T)_ij)
+
+over n training points (``A``, ``B``: n x K with K = D + small; ``W``: n x n data-only
+weights such as ``beta_a beta_b^T - iK_a``). Built from MX operations this costs a GEMM in
+CasADi's generic sparse loop (about 12x slower than BLAS here), an n x n ``exp`` and a
+reduction, each with n x n temporaries, and three times that again in reverse mode.
+
+This module writes the same computation as one C function with no n x n temporaries,
+compiled with ``-O3 -march=native -ffast-math`` so that ``exp`` vectorises through glibc's
+libmvec, together with its forward derivative (``fwd1_``) and adjoint (``adj1_``), and loads
+it with :func:`casadi.external`. CasADi then differentiates through it like any other node.
+It is hand-written because no library offers this fused reduction; it is checked against
+the pure-MX formula and finite differences in the tests.
+
+Compiled libraries are cached per (n, K, source, flags, CPU) under
+``$TK_CASADI_CACHE`` (default ``~/.cache/tk_casadi``). If no C compiler works,
+:func:`pair_kernel` returns None and callers fall back to the pure-MX graph, with a warning.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from functools import cache
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["KernelUnavailableWarning", "cache_dir", "pair_kernel", "pair_kernel_mx"]
+
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp-simd",
+         "-fPIC", "-shared")
+
+
+class KernelUnavailableWarning(RuntimeWarning):
+    """The compiled kernel could not be built; the slower pure-MX graph is used."""
+
+
+_SOURCE = r"""
+#include <math.h>
+#include <string.h>
+typedef long long int casadi_int;
+#define N @N@
+#define K @K@
+#define NAME @NAME@
+#define CAT(a, b) a##b
+#define XCAT(a, b) CAT(a, b)
+#define EXPORT __attribute__((visibility("default")))
+
+static const casadi_int s_nk[3] = {N, K, 1};
+static const casadi_int s_n1[3] = {N, 1, 1};
+static const casadi_int s_nn[3] = {N, N, 1};
+static const casadi_int s_11[3] = {1, 1, 1};
+static const double ZEROS[(N * N > N * K) ? N * N : N * K];
+
+#define IN(p) ((p) ? (p) : ZEROS)
+
+static const casadi_int* sp_in5(casadi_int i) {
+  switch (i) { case 0: case 1: return s_nk; case 2: case 3: return s_n1;
+               case 4: return s_nn; default: return 0; }
+}
+
+/* ---------------------------------------------------------------- forward */
+EXPORT int NAME(const double** arg, double** res, casadi_int* iw, double* w, int mem) {
+  const double *A = IN(arg[0]), *B = IN(arg[1]), *u = IN(arg[2]), *v = IN(arg[3]),
+               *W = IN(arg[4]);
+  double total = 0.0;
+  for (casadi_int j = 0; j < N; ++j) {
+    double bj[K];
+    for (int k = 0; k < K; ++k) bj[k] = B[j + k * N];
+    const double c = v[j];
+    const double* Wj = W + j * N;
+    double acc = 0.0;
+#pragma omp simd reduction(+:acc)
+    for (casadi_int i = 0; i < N; ++i) {
+      double t = u[i] + c;
+      for (int k = 0; k < K; ++k) t += A[i + k * N] * bj[k];
+      acc += Wj[i] * exp(t);
+    }
+    total += acc;
+  }
+  if (res[0]) res[0][0] = total;
+  return 0;
+}
+EXPORT casadi_int XCAT(NAME, _n_in)(void) { return 5; }
+EXPORT casadi_int XCAT(NAME, _n_out)(void) { return 1; }
+EXPORT const casadi_int* XCAT(NAME, _sparsity_in)(casadi_int i) { return sp_in5(i); }
+EXPORT const casadi_int* XCAT(NAME, _sparsity_out)(casadi_int i) { return i == 0 ? s_11 : 0; }
+EXPORT int XCAT(NAME, _work)(casadi_int* a, casadi_int* r, casadi_int* iw, casadi_int* w) {
+  if (a) *a = 5; if (r) *r = 1; if (iw) *iw = 0; if (w) *w = 0; return 0;
+}
+
+/* ------------------------------------------------------- forward derivative */
+EXPORT int XCAT(fwd1_, NAME)(const double** arg, double** res, casadi_int* iw, double* w,
+                             int mem) {
+  const double *A = IN(arg[0]), *B = IN(arg[1]), *u = IN(arg[2]), *v = IN(arg[3]),
+               *W = IN(arg[4]);
+  const double *dA = IN(arg[6]), *dB = IN(arg[7]), *du = IN(arg[8]), *dv = IN(arg[9]),
+               *dW = IN(arg[10]);
+  double total = 0.0;
+  for (casadi_int j = 0; j < N; ++j) {
+    double bj[K], dbj[K];
+    for (int k = 0; k < K; ++k) { bj[k] = B[j + k * N]; dbj[k] = dB[j + k * N]; }
+    const double c = v[j], dc = dv[j];
+    const double *Wj = W + j * N, *dWj = dW + j * N;
+    double acc = 0.0;
+#pragma omp simd reduction(+:acc)
+    for (casadi_int i = 0; i < N; ++i) {
+      double t = u[i] + c, dt = du[i] + dc;
+      for (int k = 0; k < K; ++k) {
+        t += A[i + k * N] * bj[k];
+        dt += dA[i + k * N] * bj[k] + A[i + k * N] * dbj[k];
+      }
+      const double e = exp(t);
+      acc += e * (Wj[i] * dt + dWj[i]);
+    }
+    total += acc;
+  }
+  if (res[0]) res[0][0] = total;
+  return 0;
+}
+EXPORT casadi_int XCAT(XCAT(fwd1_, NAME), _n_in)(void) { return 11; }
+EXPORT casadi_int XCAT(XCAT(fwd1_, NAME), _n_out)(void) { return 1; }
+EXPORT const casadi_int* XCAT(XCAT(fwd1_, NAME), _sparsity_in)(casadi_int i) {
+  if (i == 5) return s_11;
+  return sp_in5(i < 5 ? i : i - 6);
+}
+EXPORT const casadi_int* XCAT(XCAT(fwd1_, NAME), _sparsity_out)(casadi_int i) {
+  return i == 0 ? s_11 : 0;
+}
+EXPORT int XCAT(XCAT(fwd1_, NAME), _work)(casadi_int* a, casadi_int* r, casadi_int* iw,
+                                          casadi_int* w) {
+  if (a) *a = 11; if (r) *r = 1; if (iw) *iw = 0; if (w) *w = 0; return 0;
+}
+
+/* ------------------------------------------------------------------ adjoint */
+EXPORT int XCAT(adj1_, NAME)(const double** arg, double** res, casadi_int* iw, double* w,
+                             int mem) {
+  const double *A = IN(arg[0]), *B = IN(arg[1]), *u = IN(arg[2]), *v = IN(arg[3]),
+               *W = IN(arg[4]);
+  const double seed = arg[6] ? arg[6][0] : 0.0;
+  /* work: e (N), g (N), then scratch for unrequested rA (N K) and ru (N) */
+  double* e = w;
+  double* g = w + N;
+  double* rA = res[0] ? res[0] : w + 2 * N;
+  double* ru = res[2] ? res[2] : w + 2 * N + N * K;
+  double* rB = res[1];
+  double* rv = res[3];
+  double* rW = res[4];
+  memset(rA, 0, sizeof(double) * N * K);
+  memset(ru, 0, sizeof(double) * N);
+  for (casadi_int j = 0; j < N; ++j) {
+    double bj[K];
+    for (int k = 0; k < K; ++k) bj[k] = B[j + k * N];
+    const double c = v[j];
+    const double* Wj = W + j * N;
+#pragma omp simd
+    for (casadi_int i = 0; i < N; ++i) {
+      double t = u[i] + c;
+      for (int k = 0; k < K; ++k) t += A[i + k * N] * bj[k];
+      e[i] = exp(t);
+    }
+    double gv = 0.0;
+#pragma omp simd reduction(+:gv)
+    for (casadi_int i = 0; i < N; ++i) {
+      g[i] = seed * Wj[i] * e[i];
+      ru[i] += g[i];
+      gv += g[i];
+    }
+    if (rW) {
+      double* rWj = rW + j * N;
+#pragma omp simd
+      for (casadi_int i = 0; i < N; ++i) rWj[i] = seed * e[i];
+    }
+    if (rv) rv[j] = gv;
+    for (int k = 0; k < K; ++k) {
+      const double* Ak = A + k * N;
+      double* rAk = rA + k * N;
+      const double bk = bj[k];
+      double acc = 0.0;
+#pragma omp simd reduction(+:acc)
+      for (casadi_int i = 0; i < N; ++i) {
+        rAk[i] += g[i] * bk;
+        acc += g[i] * Ak[i];
+      }
+      if (rB) rB[j + k * N] = acc;
+    }
+  }
+  return 0;
+}
+EXPORT casadi_int XCAT(XCAT(adj1_, NAME), _n_in)(void) { return 7; }
+EXPORT casadi_int XCAT(XCAT(adj1_, NAME), _n_out)(void) { return 5; }
+EXPORT const casadi_int* XCAT(XCAT(adj1_, NAME), _sparsity_in)(casadi_int i) {
+  if (i == 5 || i == 6) return s_11;
+  return sp_in5(i);
+}
+EXPORT const casadi_int* XCAT(XCAT(adj1_, NAME), _sparsity_out)(casadi_int i) {
+  return sp_in5(i);
+}
+EXPORT int XCAT(XCAT(adj1_, NAME), _work)(casadi_int* a, casadi_int* r, casadi_int* iw,
+                                          casadi_int* w) {
+  if (a) *a = 7; if (r) *r = 5; if (iw) *iw = 0; if (w) *w = 3 * N + N * K; return 0;
+}
+"""
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept (``$TK_CASADI_CACHE`` or ``~/.cache/tk_casadi``)."""
+    root = os.environ.get("TK_CASADI_CACHE") or os.path.join(Path.home(), ".cache", "tk_casadi")
+    return Path(root) / "kernels"
+
+
+def _cpu_tag() -> str:
+    tag = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags")):
+                    tag += line
+                if line.startswith("flags"):
+                    break
+    except OSError:
+        pass
+    return tag
+
+
+def _compiler() -> str | None:
+    for cc in (os.environ.get("CC"), "gcc", "cc"):
+        if cc and shutil.which(cc):
+            return cc
+    return None
+
+
+@cache
+def _load_mvec() -> None:
+    # ``exp`` vectorised by gcc calls glibc's libmvec; make its symbols global first.
+    try:
+        ctypes.CDLL("libmvec.so.1", mode=ctypes.RTLD_GLOBAL)
+    except OSError:
+        pass
+
+
+@cache
+def _build(n: int, k: int) -> str | None:
+    cc = _compiler()
+    if cc is None:
+        return None
+    name = f"tk_pairkernel_{n}_{k}"
+    src = _SOURCE.replace("@N@", str(n)).replace("@K@", str(k)).replace("@NAME@", name)
+    key = hashlib.sha256((src + " ".join(FLAGS) + _cpu_tag() + cc).encode()).hexdigest()[:16]
+    out_dir = cache_dir()
+    lib = out_dir / f"{name}_{key}.so"
+    if lib.exists():
+        return str(lib)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
+        c_file = Path(tmp) / f"{name}.c"
+        c_file.write_text(src)
+        tmp_lib = Path(tmp) / lib.name
+        cmd = [cc, *FLAGS, str(c_file), "-o", str(tmp_lib), "-lm", "-lmvec"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:  # e.g. no libmvec: retry without it (scalar exp)
+            cmd = [cc, *[f for f in FLAGS if f != "-ffast-math"], str(c_file), "-o",
+                   str(tmp_lib), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                warnings.warn(f"could not compile the moment-matching kernel: {proc.stderr[:500]}",
+                              KernelUnavailableWarning, stacklevel=3)
+                return None
+        os.replace(tmp_lib, lib)  # atomic: concurrent builders never see half a file
+    return str(lib)
+
+
+def _disabled() -> bool:
+    return os.environ.get("TK_CASADI_PURE_MX", "") not in ("", "0")
+
+
+@cache
+def pair_kernel(n: int, k: int) -> ca.Function | None:
+    """The compiled kernel ``(A[n,k], B[n,k], u[n], w[n], W[n,n]) -> s`` or None.
+
+    ``s = sum_ij W_ij exp(u_i + w_j + (A B^T)_ij)``. Set ``TK_CASADI_PURE_MX=1`` to disable.
+    """
+    if _disabled():
+        return None
+    _load_mvec()
+    lib = _build(int(n), int(k))
+    if lib is None:
+        return None
+    return ca.external(f"tk_pairkernel_{n}_{k}", lib)
+
+
+def pair_kernel_mx(A, B, u, w, W):
+    """The same reduction from plain CasADi operations (reference and fallback)."""
+    n = A.shape[0]
+    ones = ca.DM.ones(n, 1)
+    logQ = ca.mtimes(ca.horzcat(A, u, ones), ca.horzcat(B, ones, w).T)
+    return ca.dot(W, ca.exp(logQ))

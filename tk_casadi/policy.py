@@ -1,0 +1,299 @@
+"""Policies: the RBF network of paper eq. (8) (PILCO's ``congp``) and a linear policy.
+
+A policy maps the (trig-augmented) state to an unsquashed action ``a``, which is then
+squashed into the bounds by ``u = u_max (9 sin a + sin 3a) / 8``. Its parameters live in a
+typed object with a flat-vector view for the NLP; :meth:`moments` propagates a Gaussian
+input ``N(m, s)`` exactly (RBF mean function, PILCO ``gp2``) followed by the squashing
+(PILCO ``gSat``), returning the action mean, covariance and ``inv(s) cov[x, u]``.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tk_casadi.moments import _squash_graph, gp_moments_graph
+
+__all__ = ["LinearPolicy", "LinearPolicyParams", "Policy", "RBFPolicy", "RBFPolicyParams"]
+
+#: congp fixes the RBF network's signal std to 1 and its noise std to 0.01.
+_RBF_LOG_SIGNAL = 0.0
+_RBF_LOG_NOISE = float(np.log(0.01))
+
+
+def _check_u_max(u_max) -> np.ndarray:
+    u = np.atleast_1d(np.asarray(u_max, dtype=float))
+    if u.ndim != 1 or not np.all(np.isfinite(u)) or np.any(u <= 0):
+        raise ValueError(f"u_max must be a vector of positive action bounds, got {u_max!r}")
+    return u
+
+
+class Policy(abc.ABC):
+    """Interface shared by all policies.
+
+    Attributes
+    ----------
+    input_dim : int, ``d`` (length of the policy input)
+    u_max : (F,) array, action bounds: actions lie in ``[-u_max, u_max]`` about ``u_offset``
+    """
+
+    input_dim: int
+    u_max: np.ndarray
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.u_max.size)
+
+    @property
+    @abc.abstractmethod
+    def n_params(self) -> int:
+        """Length of the flat parameter vector."""
+
+    @abc.abstractmethod
+    def flatten(self, params) -> np.ndarray:
+        """Typed parameters -> flat vector."""
+
+    @abc.abstractmethod
+    def unflatten(self, theta):
+        """Flat vector -> typed parameters (numbers) or a dict of expressions (symbols)."""
+
+    @abc.abstractmethod
+    def initial_params(self, rng: np.random.Generator, mean: np.ndarray, cov: np.ndarray):
+        """A random initial parameter set around the input distribution ``N(mean, cov)``."""
+
+    @abc.abstractmethod
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds on the flat parameter vector (``±inf`` where free)."""
+
+    @abc.abstractmethod
+    def _unsquashed_moments(self, theta, m, s):
+        """Mean (F,1), covariance (F,F) and inv(s) cov[x, a] (d,F) of the unsquashed action."""
+
+    @abc.abstractmethod
+    def _unsquashed_action(self, theta, x):
+        """Unsquashed action (F,1) at a deterministic input ``x`` (d,1)."""
+
+    def moments(self, theta, m, s):
+        """Moments of the squashed action at ``x ~ N(m, s)``.
+
+        Parameters
+        ----------
+        theta : (n_params,) flat parameters (numbers or symbols)
+        m : (d, 1), s : (d, d)
+
+        Returns
+        -------
+        M : (F, 1), S : (F, F), C : (d, F) = ``inv(s) cov[x, u]``
+        """
+        Ma, Sa, Ca = self._unsquashed_moments(theta, m, s)
+        M, S, C2 = _squash_graph(Ma, Sa, ca.DM(self.u_max))
+        return M, S, ca.mtimes(Ca, C2)
+
+    def action_function(self) -> ca.Function:
+        """``casadi.Function`` ``(theta, x) -> u``: the squashed action at a known input."""
+        fn = self.__dict__.get("_action_fn")
+        if fn is None:
+            th = ca.MX.sym("theta", self.n_params)
+            x = ca.MX.sym("x", self.input_dim)
+            a = self._unsquashed_action(th, x)
+            u = ca.DM(self.u_max) * (9 * ca.sin(a) + ca.sin(3 * a)) / 8
+            fn = ca.Function("policy_action", [th, x], [u], ["theta", "x"], ["u"])
+            self.__dict__["_action_fn"] = fn
+        return fn
+
+    def action(self, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Squashed action (F,) at input ``x`` (d,) with numeric parameters."""
+        return np.asarray(self.action_function()(theta, x)).reshape(-1)
+
+
+# ------------------------------------------------------------------------------ RBF
+@dataclass(frozen=True)
+class RBFPolicyParams:
+    """Parameters of the RBF policy.
+
+    Attributes
+    ----------
+    inputs : (N, d) pseudo-inputs (basis-function centres)
+    targets : (N, F) pseudo-targets
+    log_lengthscales : (d, F) log length-scales of the basis functions
+    """
+
+    inputs: np.ndarray
+    targets: np.ndarray
+    log_lengthscales: np.ndarray
+
+
+class RBFPolicy(Policy):
+    """Radial-basis-function network policy (paper eq. 8; PILCO ``congp`` + ``gSat``).
+
+    ``a(x) = sum_s beta_s k(x_s, x)``, ``beta = (K + 0.01^2 I)^-1 y`` over ``N`` pseudo
+    inputs ``x_s`` with pseudo targets ``y``; SE kernel with unit signal variance and
+    free length-scales, as in PILCO.
+
+    Parameters
+    ----------
+    input_dim : int, ``d``
+    u_max : (F,) action bounds
+    n_basis : int, ``N`` (PILCO's cart-pole uses 50; 10 is enough for quick studies)
+    max_log_lengthscale, min_log_lengthscale : bounds on the log length-scales
+    """
+
+    def __init__(self, input_dim: int, u_max, n_basis: int = 10,
+                 min_log_lengthscale: float = float(np.log(1e-2)),
+                 max_log_lengthscale: float = float(np.log(1e2))) -> None:
+        if input_dim < 1:
+            raise ValueError(f"input_dim must be positive, got {input_dim}")
+        if n_basis < 1:
+            raise ValueError(f"n_basis must be positive, got {n_basis}")
+        if not min_log_lengthscale < max_log_lengthscale:
+            raise ValueError("min_log_lengthscale must be below max_log_lengthscale")
+        self.input_dim = int(input_dim)
+        self.u_max = _check_u_max(u_max)
+        self.n_basis = int(n_basis)
+        self._ll_bounds = (min_log_lengthscale, max_log_lengthscale)
+
+    @property
+    def n_params(self) -> int:
+        N, d, F = self.n_basis, self.input_dim, self.action_dim
+        return N * d + N * F + d * F
+
+    def flatten(self, params: RBFPolicyParams) -> np.ndarray:
+        N, d, F = self.n_basis, self.input_dim, self.action_dim
+        shapes = {"inputs": (N, d), "targets": (N, F), "log_lengthscales": (d, F)}
+        for name, shp in shapes.items():
+            if np.shape(getattr(params, name)) != shp:
+                raise ValueError(f"RBFPolicyParams.{name} must have shape {shp}")
+        return np.concatenate([np.ravel(params.inputs, order="F"),
+                               np.ravel(params.targets, order="F"),
+                               np.ravel(params.log_lengthscales, order="F")])
+
+    def _split(self, theta):
+        N, d, F = self.n_basis, self.input_dim, self.action_dim
+        i1, i2 = N * d, N * d + N * F
+        return (ca.reshape(theta[:i1], N, d), ca.reshape(theta[i1:i2], N, F),
+                ca.reshape(theta[i2:], d, F))
+
+    def unflatten(self, theta) -> RBFPolicyParams:
+        th = np.asarray(theta, dtype=float).reshape(-1)
+        if th.size != self.n_params:
+            raise ValueError(f"expected {self.n_params} parameters, got {th.size}")
+        Xp, Yp, L = (np.array(a) for a in self._split(ca.DM(th)))
+        return RBFPolicyParams(inputs=Xp, targets=Yp, log_lengthscales=L)
+
+    def initial_params(self, rng: np.random.Generator, mean: np.ndarray,
+                       cov: np.ndarray) -> np.ndarray:
+        """Centres drawn from ``N(mean, cov)``, targets ``0.1 N(0, 1)``, length-scales 1.
+
+        This is PILCO's initialisation of ``congp`` around the initial state.
+        """
+        mean = np.asarray(mean, dtype=float).reshape(-1)
+        if mean.size != self.input_dim:
+            raise ValueError(f"mean must have {self.input_dim} entries")
+        Xp = rng.multivariate_normal(mean, np.asarray(cov, dtype=float), size=self.n_basis)
+        Yp = 0.1 * rng.standard_normal((self.n_basis, self.action_dim))
+        L = np.zeros((self.input_dim, self.action_dim))
+        return self.flatten(RBFPolicyParams(Xp, Yp, L))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        N, d, F = self.n_basis, self.input_dim, self.action_dim
+        lb = np.full(self.n_params, -np.inf)
+        ub = np.full(self.n_params, np.inf)
+        lb[N * d + N * F:] = self._ll_bounds[0]
+        ub[N * d + N * F:] = self._ll_bounds[1]
+        return lb, ub
+
+    def _log_hyp(self, L):
+        F = self.action_dim
+        return ca.vertcat(L, _RBF_LOG_SIGNAL * ca.DM.ones(1, F), _RBF_LOG_NOISE * ca.DM.ones(1, F))
+
+    def _beta(self, Xp, Yp, L):
+        cols = []
+        N = self.n_basis
+        for a in range(self.action_dim):
+            Z = ca.mtimes(Xp, ca.diag(ca.exp(-L[:, a])))
+            n2 = ca.sum2(Z * Z)
+            sq = ca.repmat(n2, 1, N) + ca.repmat(n2.T, N, 1) - 2 * ca.mtimes(Z, Z.T)
+            K = ca.exp(-0.5 * sq) + np.exp(2 * _RBF_LOG_NOISE) * ca.DM.eye(N)
+            cols.append(ca.solve(K, Yp[:, a]))
+        return ca.horzcat(*cols)
+
+    def _unsquashed_moments(self, theta, m, s):
+        Xp, Yp, L = self._split(theta)
+        beta = self._beta(Xp, Yp, L)
+        return gp_moments_graph(Xp, beta, None, self._log_hyp(L), m, s, model_uncertainty=False)
+
+    def _unsquashed_action(self, theta, x):
+        Xp, Yp, L = self._split(theta)
+        beta = self._beta(Xp, Yp, L)
+        outs = []
+        for a in range(self.action_dim):
+            Z = (Xp - ca.repmat(x.T, self.n_basis, 1)) * ca.repmat(ca.exp(-L[:, a]).T,
+                                                                   self.n_basis, 1)
+            outs.append(ca.dot(ca.exp(-0.5 * ca.sum2(Z * Z)), beta[:, a]))
+        return ca.vertcat(*outs)
+
+
+# --------------------------------------------------------------------------- linear
+@dataclass(frozen=True)
+class LinearPolicyParams:
+    """``a = W x + b``.
+
+    Attributes
+    ----------
+    W : (F, d) gain, b : (F,) offset
+    """
+
+    W: np.ndarray
+    b: np.ndarray
+
+
+class LinearPolicy(Policy):
+    """Linear policy ``u = squash(W x + b)``; its Gaussian moments are closed-form."""
+
+    def __init__(self, input_dim: int, u_max) -> None:
+        if input_dim < 1:
+            raise ValueError(f"input_dim must be positive, got {input_dim}")
+        self.input_dim = int(input_dim)
+        self.u_max = _check_u_max(u_max)
+
+    @property
+    def n_params(self) -> int:
+        return self.action_dim * self.input_dim + self.action_dim
+
+    def flatten(self, params: LinearPolicyParams) -> np.ndarray:
+        F, d = self.action_dim, self.input_dim
+        if np.shape(params.W) != (F, d) or np.size(params.b) != F:
+            raise ValueError(f"LinearPolicyParams needs W {(F, d)} and b ({F},)")
+        return np.concatenate([np.ravel(params.W, order="F"), np.ravel(params.b)])
+
+    def _split(self, theta):
+        F, d = self.action_dim, self.input_dim
+        return ca.reshape(theta[: F * d], F, d), ca.reshape(theta[F * d:], F, 1)
+
+    def unflatten(self, theta) -> LinearPolicyParams:
+        th = np.asarray(theta, dtype=float).reshape(-1)
+        if th.size != self.n_params:
+            raise ValueError(f"expected {self.n_params} parameters, got {th.size}")
+        W, b = self._split(ca.DM(th))
+        return LinearPolicyParams(W=np.array(W), b=np.array(b).reshape(-1))
+
+    def initial_params(self, rng: np.random.Generator, mean: np.ndarray,
+                       cov: np.ndarray) -> np.ndarray:
+        F, d = self.action_dim, self.input_dim
+        scale = 0.1 / np.sqrt(np.maximum(np.diag(np.asarray(cov, dtype=float)), 1e-6))
+        W = rng.standard_normal((F, d)) * scale
+        return self.flatten(LinearPolicyParams(W=W, b=-W @ np.asarray(mean).reshape(-1)))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.full(self.n_params, -np.inf), np.full(self.n_params, np.inf)
+
+    def _unsquashed_moments(self, theta, m, s):
+        W, b = self._split(theta)
+        return ca.mtimes(W, m) + b, ca.mtimes(ca.mtimes(W, s), W.T), W.T
+
+    def _unsquashed_action(self, theta, x):
+        W, b = self._split(theta)
+        return ca.mtimes(W, x) + b

@@ -1,0 +1,215 @@
+"""Gaussian propagation of the state distribution through policy and GP dynamics.
+
+One control step (PILCO's ``propagate``), for a state ``x ~ N(m, s)`` of dimension D:
+
+1. trig augmentation: ``z = [x, sin x_i, cos x_i, ...]`` (D1 = D + 2A), with cross terms;
+2. the policy acts on ``z[policy_inputs]``: ``u ~ N(Mu, Su)``, with ``cov[z, u]``;
+3. the GP dynamics model acts on ``[z[gp_inputs], u]`` and predicts the delta ``Δ``;
+4. ``m' = m + M_Δ``, ``s' = s + S_Δ + C + C^T`` with ``C = cov[x, Δ]``.
+
+The expected reward of eq. (10) is taken at every predicted state (``t = 1..H``) from the
+trig-augmented distribution. One step is one ``casadi.Function``; the horizon calls it
+``H`` times inside one MX graph, so the graph holds ``H`` call nodes, not ``H`` copies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tk_casadi import fastkernel
+from tk_casadi.moments import _saturating_cost_graph, _trig_graph, gp_moments_graph, pair_weights
+from tk_casadi.policy import Policy
+
+__all__ = ["DynamicsData", "RolloutSpec", "build_return_function", "build_step_function",
+           "augmented_inputs"]
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """What the rollout needs to know about the task.
+
+    Attributes
+    ----------
+    state_dim : int, D
+    angle_indices : tuple of int, angle dimensions of the state
+    horizon : int, H (number of predicted steps)
+    reward_W : (D1, D1) weight of the saturating reward on the augmented state
+    reward_target : (D1,) augmented target ``phi(x*)``
+    """
+
+    state_dim: int
+    angle_indices: tuple[int, ...]
+    horizon: int
+    reward_W: np.ndarray
+    reward_target: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.state_dim < 1:
+            raise ValueError(f"RolloutSpec.state_dim must be positive, got {self.state_dim}")
+        if int(self.horizon) < 1:
+            raise ValueError(f"RolloutSpec.horizon must be a positive number of steps, "
+                             f"got {self.horizon}")
+        D1 = self.aug_dim
+        W = np.asarray(self.reward_W, dtype=float)
+        z = np.asarray(self.reward_target, dtype=float).reshape(-1)
+        if W.shape != (D1, D1) or z.shape != (D1,):
+            raise ValueError(f"RolloutSpec.reward_W must be {(D1, D1)} and reward_target "
+                             f"({D1},) on the augmented state, got {W.shape} and {z.shape}")
+        if any(i < 0 or i >= self.state_dim for i in self.angle_indices):
+            raise ValueError(f"RolloutSpec.angle_indices {self.angle_indices} out of range")
+        object.__setattr__(self, "reward_W", W)
+        object.__setattr__(self, "reward_target", z)
+        object.__setattr__(self, "horizon", int(self.horizon))
+
+    @property
+    def aug_dim(self) -> int:
+        """D1 = D + 2A."""
+        return self.state_dim + 2 * len(self.angle_indices)
+
+    @property
+    def model_inputs(self) -> tuple[int, ...]:
+        """Indices into the augmented state seen by policy and GP: raw angles are dropped
+        and replaced by their ``(sin, cos)`` pairs (PILCO's ``poli``/``dyni``)."""
+        keep = [i for i in range(self.state_dim) if i not in self.angle_indices]
+        return tuple(keep) + tuple(range(self.state_dim, self.aug_dim))
+
+    @classmethod
+    def from_plant(cls, plant, horizon: int | None = None) -> RolloutSpec:
+        """Build the spec from a :class:`models.base.Plant`."""
+        from models.base import augment_angles
+
+        return cls(state_dim=plant.state_dim, angle_indices=tuple(plant.angle_indices),
+                   horizon=plant.episode_steps if horizon is None else horizon,
+                   reward_W=plant.reward_spec.W,
+                   reward_target=augment_angles(plant.target, plant.angle_indices))
+
+
+def augmented_inputs(spec: RolloutSpec, X: np.ndarray) -> np.ndarray:
+    """The model input ``z[model_inputs]`` of states ``X`` (N, D) -> (N, len(model_inputs))."""
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    parts = [X]
+    for i in spec.angle_indices:
+        parts.append(np.stack([np.sin(X[:, i]), np.cos(X[:, i])], axis=1))
+    Z = np.concatenate(parts, axis=1)
+    return Z[:, list(spec.model_inputs)]
+
+
+@dataclass(frozen=True)
+class DynamicsData:
+    """The numbers of a fitted GP dynamics model, as the rollout embeds them.
+
+    Attributes
+    ----------
+    inputs : (n, d_z + F) training inputs ``[z[model_inputs], u]``
+    beta : (n, D) posterior weights, one column per state delta
+    iK : (D, n, n) inverse kernel matrices (for the model-uncertainty term)
+    log_hyp : (d_z + F + 2, D)
+    """
+
+    inputs: np.ndarray
+    beta: np.ndarray
+    iK: np.ndarray
+    log_hyp: np.ndarray
+
+    @classmethod
+    def from_model(cls, model) -> DynamicsData:
+        """From a ``tk_casadi.gp.GPModel`` (anything with inputs, log_hyp, posterior)."""
+        post = model.posterior
+        return cls(inputs=np.asarray(model.inputs), beta=post.beta, iK=post.iK,
+                   log_hyp=np.asarray(model.log_hyp))
+
+
+def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, theta,
+                use_kernel: bool = True):
+    D, D1 = spec.state_dim, spec.aug_dim
+    F = policy.action_dim
+    A = len(spec.angle_indices)
+    mi = list(spec.model_inputs)
+    # 1. trig augmentation
+    if A:
+        Mt, Vt, Ct = _trig_graph(m, s, list(spec.angle_indices))
+        sc = ca.mtimes(s, Ct)
+        ma = ca.vertcat(m, Mt)
+        sa = ca.vertcat(ca.horzcat(s, sc), ca.horzcat(sc.T, Vt))
+    else:
+        ma, sa = m, s
+    # 2. policy on z[mi]
+    mp, sp = ma[mi], sa[mi, mi]
+    Mu, Su, Cu = policy.moments(theta, mp, sp)
+    czu = ca.mtimes(sa[:, mi], Cu)  # cov[z, u], D1 x F
+    mj = ca.vertcat(ma, Mu)
+    sj = ca.vertcat(ca.horzcat(sa, czu), ca.horzcat(czu.T, Su))
+    # 3. GP on [z[mi], u]
+    gi = mi + list(range(D1, D1 + F))
+    n, dg = data.inputs.shape
+    kernel = fastkernel.pair_kernel(n, dg) if use_kernel else None
+    Md, Sd, Vd = gp_moments_graph(
+        ca.DM(data.inputs), ca.DM(data.beta), [ca.DM(data.iK[a]) for a in range(D)],
+        ca.DM(data.log_hyp), mj[gi], sj[gi, gi], True, pair_kernel=kernel,
+        weights=pair_weights(data.beta, data.iK, True) if kernel is not None else None)
+    C = ca.mtimes(sj[:D, gi], Vd)  # cov[x, Δ]
+    # 4. next state
+    m_next = m + Md
+    s_next = s + Sd + C + C.T
+    s_next = (s_next + s_next.T) / 2
+    return m_next, s_next, Mu, Su
+
+
+def _expected_reward_graph(spec: RolloutSpec, m, s):
+    if spec.angle_indices:
+        Mt, Vt, Ct = _trig_graph(m, s, list(spec.angle_indices))
+        sc = ca.mtimes(s, Ct)
+        ma = ca.vertcat(m, Mt)
+        sa = ca.vertcat(ca.horzcat(s, sc), ca.horzcat(sc.T, Vt))
+    else:
+        ma, sa = m, s
+    L, _ = _saturating_cost_graph(ma, sa, ca.DM(spec.reward_target), ca.DM(spec.reward_W))
+    return 1 - L
+
+
+def build_step_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
+                        use_kernel: bool = True) -> ca.Function:
+    """One propagation step ``(m, s, theta) -> (m_next, s_next, r_next)`` as an MX Function.
+
+    ``r_next`` is the expected reward (eq. 10) at the predicted state. With
+    ``use_kernel`` (default) the O(n^2) part of the GP covariance runs in the compiled
+    kernel of :mod:`tk_casadi.fastkernel` when it can be built; ``use_kernel=False`` keeps
+    the graph pure MX (what symbolic export and ``serialize`` need).
+    """
+    D = spec.state_dim
+    m = ca.MX.sym("m", D)
+    s = ca.MX.sym("s", D, D)
+    theta = ca.MX.sym("theta", policy.n_params)
+    m1, s1, _, _ = _step_graph(data, policy, spec, m, s, theta, use_kernel)
+    r1 = _expected_reward_graph(spec, m1, s1)
+    return ca.Function("rollout_step", [m, s, theta], [m1, s1, r1],
+                       ["m", "s", "theta"], ["m_next", "s_next", "r_next"])
+
+
+def build_return_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
+                          step: ca.Function | None = None,
+                          use_kernel: bool = True) -> ca.Function:
+    """Expected return ``(theta, m0, s0) -> J = sum_{t=1..H} E[r(x_t)]`` as an MX Function.
+
+    Also returns the predicted means (D, H) and variances (D, H) of the trajectory.
+    """
+    if step is None:
+        step = build_step_function(data, policy, spec, use_kernel)
+    D = spec.state_dim
+    theta = ca.MX.sym("theta", policy.n_params)
+    m0 = ca.MX.sym("m0", D)
+    s0 = ca.MX.sym("s0", D, D)
+    m, s = m0, s0
+    J = 0
+    means, variances = [], []
+    for _ in range(spec.horizon):
+        m, s, r = step(m, s, theta)
+        J = J + r
+        means.append(m)
+        variances.append(ca.diag(s))
+    return ca.Function("expected_return", [theta, m0, s0],
+                       [J, ca.horzcat(*means), ca.horzcat(*variances)],
+                       ["theta", "m0", "s0"], ["J", "means", "variances"])
