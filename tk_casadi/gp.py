@@ -29,23 +29,30 @@ Gradient method. The LML is a :class:`casadi.Callback` that factorises
 gradients (checked against finite differences in the tests); the penalty and constraint
 are ordinary CasADi expressions. The alternative, CasADi AD through an MX graph with
 ``solve`` and ``log(det(K))``, was measured at n = 300, D = 6 (this machine, one run):
-value and gradient took 80-160 ms against 10-15 ms for the Callback, and ``det`` overflowed
+value and gradient took 78-160 ms against 3-4 ms for the Callback, and ``det`` overflowed
 to ``-inf`` LML at signal std 30, noise std 3 (a valid point, LML -1208). So the Callback
 is used. IPOPT runs with a limited-memory Hessian (the Callback gives no second
 derivatives; an exact Hessian would need ``D+2`` extra n^3 solves per iteration).
 
-Fit and prediction times (``python benchmarks/bench_gp.py``, n = 300, D = 6, E = 4, the
-2-core shared development machine, one BLAS thread):
+Fit and prediction times, measured with ``python benchmarks/bench_gp.py`` (n = 300, D = 6,
+E = 4, one BLAS thread, on the 2-core development machine shared with other jobs, so
++-30 %; the references run in the same process on the same data):
 
-========================================  ==========  ===============================
-what                                      time        reference (same run)
-========================================  ==========  ===============================
-``fit_gp`` (IPOPT + Callback), 4 outputs  see below   SciPy L-BFGS-B, same objective
-``predict_function`` one point            see below   NumPy one point
-``moments`` (cached Function), one input  see below   ``gp_moments`` (graph rebuilt)
-========================================  ==========  ===============================
+==========================================  ========  ===========================  =======
+what                                        ours      reference                    ratio
+==========================================  ========  ===========================  =======
+LML + gradient, one output (Callback)       3.7 ms    MX AD (``solve``, ``det``)   0.04
+``fit_gp``, 4 outputs (IPOPT, 78 iter.)     0.59 s    SciPy L-BFGS-B, same f, df   1.6
+``predict_function``, one point             0.60 ms   NumPy                        2.3
+``predict``, batch of 100 (NumPy path)      2.8 ms    NumPy                        0.9
+``moments``, cached Function, one input     10.5 ms   NumPy moment matching        1.5
+``GPModel.from_data`` (posterior, 4 outs)   25 ms
+==========================================  ========  ===========================  =======
 
-MEASURED_TIMES_PLACEHOLDER
+IPOPT and L-BFGS-B reach the same objective (-942.51); IPOPT needs 120 LML values and 82
+gradients against SciPy's 89 value+gradient pairs, plus CasADi's per-call overhead. With
+IPOPT's default L-BFGS history of 6 it took 221 values and 110 gradients, so the history
+is set to 20.
 """
 
 from __future__ import annotations
@@ -164,6 +171,8 @@ class FitReport:
     objective : (E,) penalised negative LML at the returned hyper-parameters
     kept_initial : per output, True when IPOPT's point was worse than the initial point
         and the initial point was kept
+    lml_evaluations : LML values computed per output (all starts, line searches included)
+    gradient_evaluations : LML gradients computed per output
     n_fit_points : number of training points used for fitting
     seconds : wall time of the whole fit
     """
@@ -174,6 +183,8 @@ class FitReport:
     objective_init: np.ndarray
     objective: np.ndarray
     kept_initial: tuple[bool, ...]
+    lml_evaluations: tuple[int, ...]
+    gradient_evaluations: tuple[int, ...]
     n_fit_points: int
     seconds: float
 
@@ -451,10 +462,13 @@ def fit_gp(
         "ipopt.tol": float(opts.tol),
         "ipopt.acceptable_tol": float(opts.acceptable_tol),
         "ipopt.acceptable_iter": 5,
+        # measured at n = 300, D = 6, E = 4: 120 LML values + 82 gradients instead of
+        # 221 + 110 with IPOPT's default history of 6
+        "ipopt.limited_memory_max_history": 20,
     }
 
     H = np.empty((D + 2, E))
-    status, success, iters, kept = [], [], [], []
+    status, success, iters, kept, n_val, n_grad = [], [], [], [], [], []
     obj0, obj = np.empty(E), np.empty(E)
     for a in range(E):
         lml_cb = _LMLCallback(f"lml_{a}", Xf, Yf[:, a])
@@ -493,6 +507,8 @@ def fit_gp(
         success.append(ok_a)
         iters.append(it_a)
         kept.append(kept_a)
+        n_val.append(lml_cb.n_value)
+        n_grad.append(lml_cb.n_grad)
         if not ok_a:
             warnings.warn(
                 f"GP output {a}: IPOPT returned '{st_a}' after {it_a} iterations; "
@@ -507,6 +523,7 @@ def fit_gp(
     report = FitReport(
         status=tuple(status), success=tuple(success), iterations=tuple(iters),
         objective_init=obj0, objective=obj, kept_initial=tuple(kept),
+        lml_evaluations=tuple(n_val), gradient_evaluations=tuple(n_grad),
         n_fit_points=Xf.shape[0], seconds=time.perf_counter() - t_start,
     )
     return GPModel(X, Y, H, fit_report=report)

@@ -8,6 +8,8 @@ import warnings
 import casadi as ca
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tk_casadi.errors import DataError, JitterWarning
 from tk_casadi.gp import (
@@ -213,6 +215,22 @@ def test_ipopt_failure_is_reported_not_raised(fitted):
     assert np.all(np.isfinite(model.predict(X[:3])[0]))
 
 
+def test_worse_ipopt_point_falls_back_to_the_initial_point(fitted):
+    X, Y, model = fitted
+    # one IPOPT iteration from the optimum does not improve on it
+    with pytest.warns(FitWarning) as record:
+        warm = fit_gp(X, Y, GPFitOptions(max_iter=1), init_log_hyp=model.log_hyp)
+    assert any("kept the initial hyper-parameters" in str(w.message) for w in record)
+    rep = warm.fit_report
+    assert any(rep.kept_initial)
+    for a, kept in enumerate(rep.kept_initial):
+        if kept:
+            np.testing.assert_array_equal(warm.log_hyp[:, a], model.log_hyp[:, a])
+            assert rep.objective[a] == rep.objective_init[a]
+        else:
+            assert rep.objective[a] < rep.objective_init[a]
+
+
 # ------------------------------------------------------------------------- bad input
 def test_nan_in_data_names_the_row():
     rng = np.random.default_rng(6)
@@ -386,3 +404,17 @@ def test_lml_snr_and_sizes(fitted):
                                np.exp(model.log_hyp[2] - model.log_hyp[3]))
     assert (model.n_points, model.input_dim, model.output_dim) == (40, 2, 2)
     assert GPModel.from_data(X, Y, model.log_hyp).fit_status == ("not fitted",) * 2
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.lists(st.floats(-2, 2), min_size=2, max_size=2),
+    st.lists(st.floats(-1, 1), min_size=4, max_size=4),
+)
+def test_moments_covariance_is_symmetric_psd(fitted, m, a):
+    _, _, model = fitted
+    A = np.array(a).reshape(2, 2)
+    s = A @ A.T
+    _, S, _ = model.moments(np.array(m), s)
+    np.testing.assert_allclose(S, S.T, atol=1e-12)
+    assert np.linalg.eigvalsh(S).min() > -1e-9

@@ -1,0 +1,232 @@
+"""Benchmark GP fitting and prediction (n = 300, D = 6, E = 4) against NumPy/SciPy.
+
+Run ``python benchmarks/bench_gp.py`` (``--n``, ``--D``, ``--E`` to change sizes). One
+BLAS thread unless ``OMP_NUM_THREADS``/``OPENBLAS_NUM_THREADS`` say otherwise. Prints a
+table of wall times with the ratio ``tk_casadi / reference``; the references run in the
+same process on the same data:
+
+* LML value + gradient: the Callback's NumPy/SciPy evaluation vs CasADi AD through an MX
+  graph with ``solve`` and ``log(det(K))`` (the alternative the Callback replaced);
+* fitting: :func:`tk_casadi.gp.fit_gp` (IPOPT) vs ``scipy.optimize.minimize`` L-BFGS-B on
+  the same penalised objective with the same analytic gradient and box bounds (the SNR
+  bound is then only the penalty: L-BFGS-B has no general constraints);
+* prediction: ``predict_function`` and ``moments`` (cached CasADi Functions) vs plain
+  NumPy written here.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import casadi as ca  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
+
+from tk_casadi.gp import (  # noqa: E402
+    GPFitOptions,
+    GPModel,
+    fit_gp,
+    initial_log_hyp,
+    lml_and_gradient,
+)
+from tk_casadi.kernel import se_ard  # noqa: E402
+from tk_casadi.moments import gp_moments  # noqa: E402
+
+
+def best_time(fn, repeat: int = 5, number: int = 1) -> float:
+    """Smallest mean wall time of ``number`` calls over ``repeat`` rounds (seconds)."""
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.perf_counter() - t) / number)
+    return best
+
+
+def make_data(n: int, D: int, E: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, D))
+    W = rng.standard_normal((D, E)) / np.sqrt(D)
+    Y = np.sin(X @ W) + 0.2 * np.cos(2 * X[:, :1])
+    return X, Y + 0.05 * rng.standard_normal((n, E))
+
+
+# ----------------------------------------------------------------- NumPy references
+def np_penalised_objective(h, X, y, log_std_x, opts: GPFitOptions):
+    """``-LML + hypCurb penalties`` and gradient, for SciPy."""
+    lml, g = lml_and_gradient(X, y, h)
+    D, p = X.shape[1], opts.penalty_power
+    c_ls, c_snr = np.log(opts.ls_max), np.log(opts.snr_max)
+    u = (h[:D] - log_std_x) / c_ls
+    r = (h[D] - h[D + 1]) / c_snr
+    f = -lml + np.sum(u**p) + r**p
+    grad = -g
+    grad[:D] += p * u ** (p - 1) / c_ls
+    grad[D] += p * r ** (p - 1) / c_snr
+    grad[D + 1] -= p * r ** (p - 1) / c_snr
+    return f, grad
+
+
+def np_predict(X, beta, iK, H, x):
+    """Mean and latent variance at one input or a batch (N, D)."""
+    xq = np.atleast_2d(x)
+    D, E = X.shape[1], beta.shape[1]
+    mean = np.empty((xq.shape[0], E))
+    var = np.empty((xq.shape[0], E))
+    for a in range(E):
+        Ks = se_ard(xq, X, H[:, a])
+        mean[:, a] = Ks @ beta[:, a]
+        var[:, a] = np.exp(2 * H[D, a]) - np.sum((Ks @ iK[a]) * Ks, 1)
+    return mean, var
+
+
+def np_moments(X, beta, iK, H, m, s):
+    """Exact moment matching (PILCO gp0) in NumPy: M (E,), S (E, E), V (D, E)."""
+    n, D = X.shape
+    E = beta.shape[1]
+    nu = X - m
+    M, V, logk = np.empty(E), np.empty((D, E)), np.empty((n, E))
+    il2 = np.exp(-2 * H[:D])
+    for a in range(E):
+        il = np.exp(-H[:D, a])
+        B = il[:, None] * s * il[None, :] + np.eye(D)
+        z = nu * il
+        t = np.linalg.solve(B, z.T).T
+        lb = np.exp(-0.5 * np.sum(z * t, 1)) * beta[:, a]
+        c = np.exp(2 * H[D, a]) / np.sqrt(np.linalg.det(B))
+        M[a] = c * lb.sum()
+        V[:, a] = c * il * (t.T @ lb)
+        logk[:, a] = 2 * H[D, a] - 0.5 * np.sum(z * z, 1)
+    S = np.empty((E, E))
+    for a in range(E):
+        za = nu * il2[:, a]
+        for b in range(a + 1):
+            zb = nu * il2[:, b]
+            R = s * (il2[:, a] + il2[:, b])[None, :] + np.eye(D)
+            T = np.linalg.solve(R, s) / 2
+            za_T = za @ T
+            logQ = (logk[:, a] + np.sum(za_T * za, 1))[:, None] + (
+                logk[:, b] + np.sum((zb @ T) * zb, 1))[None, :] + 2 * za_T @ zb.T
+            Q = np.exp(logQ) / np.sqrt(np.linalg.det(R))
+            S[a, b] = beta[:, a] @ Q @ beta[:, b]
+            if a == b:
+                S[a, a] += np.exp(2 * H[D, a]) - np.sum(iK[a] * Q)
+            S[b, a] = S[a, b]
+    return M, S - np.outer(M, M), V
+
+
+def mx_ad_lml(X, y):
+    """LML + gradient by CasADi AD through MX ``solve`` and ``log(det(K))``."""
+    n, D = X.shape
+    h = ca.MX.sym("h", D + 2)
+    Z = ca.mtimes(ca.DM(X), ca.diag(ca.exp(-h[:D])))
+    r = ca.sum2(Z * Z)
+    sq = ca.repmat(r, 1, n) + ca.repmat(r.T, n, 1) - 2 * ca.mtimes(Z, Z.T)
+    K = ca.exp(2 * h[D] - 0.5 * sq) + ca.exp(2 * h[D + 1]) * ca.DM.eye(n)
+    yc = ca.DM(y)
+    lml = -0.5 * ca.dot(yc, ca.solve(K, yc)) - 0.5 * ca.log(ca.det(K)) - n / 2 * np.log(2 * np.pi)
+    return ca.Function("mx_lml", [h], [lml, ca.gradient(lml, h)])
+
+
+# ------------------------------------------------------------------------------ main
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=300)
+    parser.add_argument("--D", type=int, default=6)
+    parser.add_argument("--E", type=int, default=4)
+    args = parser.parse_args()
+    n, D, E = args.n, args.D, args.E
+    X, Y = make_data(n, D, E)
+    opts = GPFitOptions()
+    rows: list[tuple[str, float, str, float, str]] = []
+
+    # LML + gradient: Callback (NumPy) vs MX AD
+    H0 = initial_log_hyp(X, Y)
+    h0 = H0[:, 0]
+    t_np = best_time(lambda: lml_and_gradient(X, Y[:, 0], h0))
+    F = mx_ad_lml(X, Y[:, 0])
+    t_mx = best_time(lambda: F(h0), repeat=3)
+    v_np, g_np = lml_and_gradient(X, Y[:, 0], h0)
+    v_mx, g_mx = (np.array(v).ravel() for v in F(h0))
+    big = h0.copy()
+    big[D], big[D + 1] = np.log(30.0), np.log(3.0)
+    note = (f"|dLML| {abs(v_np - v_mx[0]):.1e}, |dgrad| {np.abs(g_np - g_mx).max():.1e}; "
+            f"at alpha=30, sigma=3 MX gives {float(F(big)[0]):.4g}, "
+            f"NumPy {lml_and_gradient(X, Y[:, 0], big)[0]:.4g}")
+    rows.append(("LML + gradient, one output", t_np, "MX AD (solve, det)", t_mx, note))
+
+    # fitting: IPOPT vs SciPy L-BFGS-B
+    t = time.perf_counter()
+    model = fit_gp(X, Y, opts)
+    t_fit = time.perf_counter() - t
+    log_std_x = np.log(X.std(0, ddof=1))
+    lo_sig = np.log(opts.noise_floor)
+    t = time.perf_counter()
+    f_scipy, nfev = 0.0, 0
+    for a in range(E):
+        hi_sig = np.log(Y[:, a].std(ddof=1)) + np.log(1e4)
+        span = 2 * np.log(opts.ls_max)
+        bounds = [(v - span, v + span) for v in log_std_x] + [(lo_sig, hi_sig)] * 2
+        res = scipy.optimize.minimize(
+            np_penalised_objective, H0[:, a], args=(X, Y[:, a], log_std_x, opts),
+            jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": opts.max_iter},
+        )
+        f_scipy += float(res.fun)
+        nfev += int(res.nfev)
+    t_scipy = time.perf_counter() - t
+    rep = model.fit_report
+    rows.append((
+        f"fit_gp, {E} outputs", t_fit, "SciPy L-BFGS-B", t_scipy,
+        f"objective {rep.objective.sum():.6g} vs {f_scipy:.6g}; IPOPT: "
+        f"{sum(rep.iterations)} iterations, {sum(rep.lml_evaluations)} LML values, "
+        f"{sum(rep.gradient_evaluations)} gradients; SciPy: {nfev} value+gradient "
+        f"evaluations; {rep.status}",
+    ))
+
+    # prediction
+    post = model.posterior
+    x = X[0] + 0.1
+    pf = model.predict_function
+    t_pf = best_time(lambda: pf(x), number=50)
+    t_npp = best_time(lambda: np_predict(X, post.beta, post.iK, model.log_hyp, x), number=50)
+    err = np.abs(np.array(pf(x)[0]).ravel() - np_predict(X, post.beta, post.iK,
+                                                         model.log_hyp, x)[0][0]).max()
+    rows.append(("predict_function, one point", t_pf, "NumPy", t_npp, f"|dmean| {err:.1e}"))
+    Xq = X[:100] + 0.05
+    t_pb = best_time(lambda: model.predict(Xq), number=5)
+    t_npb = best_time(lambda: np_predict(X, post.beta, post.iK, model.log_hyp, Xq), number=5)
+    rows.append(("predict, batch of 100", t_pb, "NumPy", t_npb, ""))
+
+    m = X[0]
+    s = 0.1 * np.eye(D) + 0.02
+    model.moments(m, s)  # build the cached Function
+    t_mom = best_time(lambda: model.moments(m, s), number=10)
+    t_npm = best_time(lambda: np_moments(X, post.beta, post.iK, model.log_hyp, m, s), number=10)
+    Mc, Sc, Vc = model.moments(m, s)
+    Mn, Sn, Vn = np_moments(X, post.beta, post.iK, model.log_hyp, m, s)
+    err = max(np.abs(Mc - Mn).max(), np.abs(Sc - Sn).max(), np.abs(Vc - Vn).max())
+    rows.append(("moments (cached Function)", t_mom, "NumPy", t_npm, f"max |diff| {err:.1e}"))
+    t_gpm = best_time(lambda: gp_moments(X, Y, model.log_hyp, m, s), repeat=2)
+    rows.append(("gp_moments (posterior + graph each call)", t_gpm, "NumPy", t_npm, ""))
+    t_new = best_time(lambda: GPModel.from_data(X, Y, model.log_hyp), repeat=3)
+    rows.append(("GPModel.from_data (posterior)", t_new, "-", np.nan, ""))
+
+    print(f"GP benchmark: n = {n}, D = {D}, E = {E}, "
+          f"BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}, casadi {ca.__version__}")
+    print(f"{'what':42s} {'time [ms]':>10s}  {'reference':22s} {'ref [ms]':>9s} {'ratio':>7s}")
+    for what, t_ours, ref, t_ref, extra in rows:
+        ratio = t_ours / t_ref if np.isfinite(t_ref) else np.nan
+        print(f"{what:42s} {1e3 * t_ours:10.3f}  {ref:22s} {1e3 * t_ref:9.3f} {ratio:7.2f}")
+        if extra:
+            print(f"    {extra}")
+
+
+if __name__ == "__main__":
+    main()
