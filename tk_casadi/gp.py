@@ -35,16 +35,16 @@ is used. IPOPT runs with a limited-memory Hessian (the Callback gives no second
 derivatives; an exact Hessian would need ``D+2`` extra n^3 solves per iteration).
 
 Fit and prediction times, measured with ``python benchmarks/bench_gp.py`` (n = 300, D = 6,
-E = 4, one BLAS thread, on the 2-core development machine shared with other jobs, so
-+-30 %; the references run in the same process on the same data):
+E = 4, one BLAS thread, on the 2-core development machine shared with other jobs; two runs,
+first run shown, ratios of both; the references run in the same process on the same data):
 
 ==========================================  ========  ===========================  =======
 what                                        ours      reference                    ratio
 ==========================================  ========  ===========================  =======
 LML + gradient, one output (Callback)       3.7 ms    MX AD (``solve``, ``det``)   0.04
-``fit_gp``, 4 outputs (IPOPT, 78 iter.)     0.59 s    SciPy L-BFGS-B, same f, df   1.6
-``predict_function``, one point             0.60 ms   NumPy                        2.3
-``predict``, batch of 100 (NumPy path)      2.8 ms    NumPy                        0.9
+``fit_gp``, 4 outputs (IPOPT, 78 iter.)     0.59 s    SciPy L-BFGS-B, same f, df   1.6-2.2
+``predict_function``, one point             0.60 ms   NumPy                        2.2-2.3
+``predict``, batch of 100 (NumPy path)      2.8 ms    NumPy                        0.9-1.0
 ``moments``, cached Function, one input     10.5 ms   NumPy moment matching        1.5
 ``GPModel.from_data`` (posterior, 4 outs)   25 ms
 ==========================================  ========  ===========================  =======
@@ -434,6 +434,15 @@ def fit_gp(
     DataError
         NaN/Inf entries (naming rows and columns), mismatched shapes, fewer than 2 points,
         or an ``init_log_hyp`` of the wrong shape.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.linspace(-2, 2, 20)[:, None]
+    >>> model = fit_gp(X, np.sin(X))
+    >>> mean, var = model.predict(np.array([0.5]))
+    >>> bool(abs(mean[0] - np.sin(0.5)) < 1e-2), model.fit_report.success
+    (True, (True,))
     """
     t_start = time.perf_counter()
     opts = GPFitOptions() if options is None else options
