@@ -97,7 +97,7 @@ def np_policy(policy: Policy, theta, m, s):
     else:
         raise TypeError(f"no NumPy reference for {type(policy).__name__}")
     M, S, C2 = np_squash(Ma, Sa, policy.u_max)
-    return M, S, Ca @ C2
+    return M + policy.u_offset, S, Ca @ C2
 
 
 def np_reward(m, s, z, W):

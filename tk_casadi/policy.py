@@ -37,11 +37,30 @@ class Policy(abc.ABC):
     Attributes
     ----------
     input_dim : int, ``d`` (length of the policy input)
-    u_max : (F,) array, action bounds: actions lie in ``[-u_max, u_max]`` about ``u_offset``
+    u_max : (F,) array, half-width of the action range
+    u_offset : (F,) array, its centre: actions lie in ``u_offset ± u_max``
     """
 
     input_dim: int
     u_max: np.ndarray
+    u_offset: np.ndarray
+
+    def _set_bounds(self, u_max, u_offset) -> None:
+        self.u_max = _check_u_max(u_max)
+        off = np.zeros(self.u_max.size) if u_offset is None else np.asarray(u_offset, float)
+        off = np.broadcast_to(off.reshape(-1), self.u_max.shape).copy()
+        if not np.all(np.isfinite(off)):
+            raise ValueError(f"u_offset must be finite, got {u_offset!r}")
+        self.u_offset = off
+
+    @classmethod
+    def for_bounds(cls, input_dim: int, low, high, **kwargs):
+        """A policy with actions in ``[low, high]`` (centre u_offset, half-width u_max)."""
+        low = np.atleast_1d(np.asarray(low, float))
+        high = np.atleast_1d(np.asarray(high, float))
+        if low.shape != high.shape or np.any(high <= low):
+            raise ValueError(f"action bounds must satisfy low < high, got {low} and {high}")
+        return cls(input_dim, (high - low) / 2, u_offset=(high + low) / 2, **kwargs)
 
     @property
     def action_dim(self) -> int:
@@ -90,7 +109,7 @@ class Policy(abc.ABC):
         """
         Ma, Sa, Ca = self._unsquashed_moments(theta, m, s)
         M, S, C2 = _squash_graph(Ma, Sa, ca.DM(self.u_max))
-        return M, S, ca.mtimes(Ca, C2)
+        return M + ca.DM(self.u_offset), S, ca.mtimes(Ca, C2)
 
     def action_function(self) -> ca.Function:
         """``casadi.Function`` ``(theta, x) -> u``: the squashed action at a known input."""
@@ -99,7 +118,7 @@ class Policy(abc.ABC):
             th = ca.MX.sym("theta", self.n_params)
             x = ca.MX.sym("x", self.input_dim)
             a = self._unsquashed_action(th, x)
-            u = ca.DM(self.u_max) * (9 * ca.sin(a) + ca.sin(3 * a)) / 8
+            u = ca.DM(self.u_offset) + ca.DM(self.u_max) * (9 * ca.sin(a) + ca.sin(3 * a)) / 8
             fn = ca.Function("policy_action", [th, x], [u], ["theta", "x"], ["u"])
             self.__dict__["_action_fn"] = fn
         return fn
@@ -143,7 +162,7 @@ class RBFPolicy(Policy):
 
     def __init__(self, input_dim: int, u_max, n_basis: int = 10,
                  min_log_lengthscale: float = float(np.log(1e-2)),
-                 max_log_lengthscale: float = float(np.log(1e2))) -> None:
+                 max_log_lengthscale: float = float(np.log(1e2)), u_offset=None) -> None:
         if input_dim < 1:
             raise ValueError(f"input_dim must be positive, got {input_dim}")
         if n_basis < 1:
@@ -151,7 +170,7 @@ class RBFPolicy(Policy):
         if not min_log_lengthscale < max_log_lengthscale:
             raise ValueError("min_log_lengthscale must be below max_log_lengthscale")
         self.input_dim = int(input_dim)
-        self.u_max = _check_u_max(u_max)
+        self._set_bounds(u_max, u_offset)
         self.n_basis = int(n_basis)
         self._ll_bounds = (min_log_lengthscale, max_log_lengthscale)
 
@@ -253,11 +272,11 @@ class LinearPolicyParams:
 class LinearPolicy(Policy):
     """Linear policy ``u = squash(W x + b)``; its Gaussian moments are closed-form."""
 
-    def __init__(self, input_dim: int, u_max) -> None:
+    def __init__(self, input_dim: int, u_max, u_offset=None) -> None:
         if input_dim < 1:
             raise ValueError(f"input_dim must be positive, got {input_dim}")
         self.input_dim = int(input_dim)
-        self.u_max = _check_u_max(u_max)
+        self._set_bounds(u_max, u_offset)
 
     @property
     def n_params(self) -> int:
