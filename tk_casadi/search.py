@@ -184,6 +184,9 @@ class PolicySearch:
             "ipopt.sb": "yes",
             "print_time": bool(o.verbose),
             "error_on_fail": False,
+            # NaN trial points (e.g. an exploding variance) are rejected by IPOPT's line
+            # search; CasADi need not print a warning for each of them
+            "show_eval_warnings": False,
             "iteration_callback": self._recorder,
         }
         self.solver = ca.nlpsol("policy_search", "ipopt", {"x": theta, "p": p, "f": -J}, opts)

@@ -1,0 +1,186 @@
+"""Command-line interface: ``tk-casadi plants | demo | learn``.
+
+* ``plants`` lists the registered plants and their parameters.
+* ``demo`` is the short main job: it gathers random-action transitions of the cart-pole,
+  fits the GP dynamics model, checks one-step predictions on held-out transitions, and
+  propagates an uncertain state through the model by exact moment matching against a
+  Monte-Carlo simulation of the same model. (The Trapper Keeper transfer demo replaces it
+  once transfer lands.)
+* ``learn`` runs the PILCO loop on a plant and writes the episode log as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _write_json_atomic(path: Path, payload) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(payload, fh, indent=2, default=float)
+    os.replace(tmp, path)
+
+
+def _cmd_plants(args) -> int:
+    import models
+
+    for name in models.registered():
+        plant = models.load(name)
+        print(f"{name}: state {plant.state_names}, action {plant.action_names} in "
+              f"[{plant.action_low}, {plant.action_high}], dt {plant.dt} s, "
+              f"{plant.episode_steps} steps")
+        print(f"    {plant.params}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    import models
+    from tk_casadi.gp import GPFitOptions, fit_gp
+    from tk_casadi.learner import run_episode, transitions
+    from tk_casadi.rollout import RolloutSpec, augmented_inputs
+
+    rng = np.random.default_rng(args.seed)
+    plant = models.load("cartpole")
+    spec = RolloutSpec.from_plant(plant)
+    print(f"[1/4] {args.episodes} random-action episodes on the dm-control cart-pole "
+          f"({plant.episode_steps} steps of {plant.dt} s each)")
+    parts = []
+    for _ in range(args.episodes):
+        X, U, _ = run_episode(plant, rng, plant.episode_steps,
+                              lambda x: rng.uniform(plant.action_low, plant.action_high))
+        parts.append(transitions(spec, X, U))
+    Z = np.vstack([p[0] for p in parts])
+    Y = np.vstack([p[1] for p in parts])
+    n_train = int(0.8 * len(Z))
+    perm = rng.permutation(len(Z))
+    tr, te = perm[:n_train], perm[n_train:]
+    print(f"[2/4] fitting 4 SE-ARD GPs (IPOPT) on {n_train} transitions, "
+          f"{Z.shape[1]} inputs")
+    t0 = time.perf_counter()
+    model = fit_gp(Z[tr], Y[tr], GPFitOptions())
+    print(f"      fitted in {time.perf_counter() - t0:.2f} s; signal/noise ratios "
+          f"{np.round(model.signal_to_noise, 1)}")
+    mean, var = model.predict(Z[te])
+    err = Y[te] - mean
+    z = err / np.sqrt(var + np.exp(2 * model.log_hyp[-1]))
+    for j, nm in enumerate(plant.state_names):
+        print(f"      held-out delta {nm:10s}: RMSE {np.sqrt(np.mean(err[:, j] ** 2)):.4f} "
+              f"(target std {Y[te, j].std():.4f}), mean |z| {np.mean(np.abs(z[:, j])):.2f}")
+    print("[3/4] one-step moment matching at an uncertain state vs 20000 Monte-Carlo draws")
+    x0 = plant.initial_mean
+    s0 = plant.initial_cov
+    u = np.array([0.5])
+    from tk_casadi.moments import trig_moments
+
+    Mt, Vt, Ct = trig_moments(x0, s0, spec.angle_indices)
+    ma = np.concatenate([x0, Mt])
+    sc = s0 @ Ct
+    sa = np.block([[s0, sc], [sc.T, Vt]])
+    mi = list(spec.model_inputs)
+    mz = np.concatenate([ma[mi], u])
+    sz = np.zeros((len(mz), len(mz)))
+    sz[:-1, :-1] = sa[np.ix_(mi, mi)]
+    M, S, V = model.moments(mz, sz)
+    xs = rng.multivariate_normal(x0, s0, size=20000)
+    zs = np.hstack([augmented_inputs(spec, xs), np.tile(u, (len(xs), 1))])
+    fm, fv = model.predict(zs)
+    mc_mean = fm.mean(0)
+    mc_var = fm.var(0) + fv.mean(0)
+    for j, nm in enumerate(plant.state_names):
+        print(f"      delta {nm:10s}: mean {M[j]: .5f} (MC {mc_mean[j]: .5f}), "
+              f"var {S[j, j]:.3e} (MC {mc_var[j]:.3e})")
+    print("[4/4] done: the model is a casadi.Function usable on numbers and symbols")
+    print(f"      {model.predict_function}")
+    return 0
+
+
+def _cmd_learn(args) -> int:
+    import models
+    from tk_casadi.gp import GPFitOptions
+    from tk_casadi.learner import Learner, LearnerOptions
+    from tk_casadi.search import SearchOptions
+
+    overrides = {}
+    for item in args.param or []:
+        key, _, val = item.partition("=")
+        overrides[key] = float(val)
+    plant = models.load(args.plant, **overrides)
+    opts = LearnerOptions(episodes=args.episodes, n_basis=args.basis, horizon=args.horizon,
+                          gp=GPFitOptions(), search=SearchOptions(max_iter=args.max_iter,
+                                                                  max_wall_time=args.max_time))
+
+    def show(rec) -> None:
+        print(f"episode {rec.episode:2d} ({rec.kind:12s}) reward {rec.reward:7.3f}  "
+              f"predicted {rec.predicted_return:7.3f}  data {rec.n_real:4d}  "
+              f"fit {rec.fit_seconds:5.1f} s  search {rec.search_seconds:5.1f} s  "
+              f"{rec.search_status}", flush=True)
+
+    log = Learner(plant, opts, on_episode=show).run(np.random.default_rng(args.seed))
+    if args.out:
+        payload = {"plant": args.plant, "overrides": overrides, "seed": args.seed,
+                   "options": dataclasses.asdict(opts), "episodes": log.summary(),
+                   "theta": log.theta.tolist()}
+        _write_json_atomic(Path(args.out), payload)
+        print(f"wrote {args.out}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.plot(log.rewards, "o-", label="real")
+        ax.plot([r.predicted_return for r in log.records], "s--", label="predicted")
+        ax.set_xlabel("episode")
+        ax.set_ylabel("episode reward")
+        ax.set_title(f"PILCO on {args.plant}")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``tk-casadi`` command."""
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    parser = argparse.ArgumentParser(prog="tk-casadi", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("plants", help="list the registered plants")
+    p = sub.add_parser("demo", help="short GP-dynamics demo on the cart-pole")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=4, help="random episodes to gather")
+    p = sub.add_parser("learn", help="run the PILCO loop on a plant")
+    p.add_argument("--plant", default="cartpole")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="override a physical parameter, e.g. pole_mass=1.0")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--basis", type=int, default=50, help="RBF basis functions")
+    p.add_argument("--horizon", type=int, default=None)
+    p.add_argument("--max-iter", type=int, default=100, help="IPOPT iterations per episode")
+    p.add_argument("--max-time", type=float, default=120.0, help="seconds per policy search")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the episode log as JSON")
+    p.add_argument("--plot", default=None, help="write the reward curve as PNG")
+    args = parser.parse_args(argv)
+    try:
+        return {"plants": _cmd_plants, "demo": _cmd_demo, "learn": _cmd_learn}[args.command](args)
+    except (ValueError, TypeError, KeyError) as exc:
+        print(f"tk-casadi: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

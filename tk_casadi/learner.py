@@ -1,0 +1,341 @@
+"""The PILCO learning loop: interact, fit the GP dynamics, search the policy, repeat.
+
+:class:`Learner` runs the loop on any :class:`models.base.Plant`. Transfer methods plug in
+through ``training_set``: a callable that turns the real transitions gathered so far into
+the data the dynamics GP is fitted on (Trapper Keeper adds prototypes and keeps a fixed
+total of ``m`` instances; QTL supplies initial hyper-parameters). The default uses the real
+transitions as they are.
+
+Every episode is recorded in an :class:`EpisodeRecord`: real reward, the model's
+predicted return, data sizes, timings, the IPOPT status and the trajectory.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tk_casadi.gp import GPFitOptions, GPModel, fit_gp
+from tk_casadi.moments import trig_moments
+from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
+from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs
+from tk_casadi.search import PolicySearch, SearchOptions, SearchWarning
+
+__all__ = [
+    "EpisodeRecord",
+    "Learner",
+    "LearnerOptions",
+    "LearningLog",
+    "TrainingData",
+    "initial_input_distribution",
+    "run_episode",
+    "transitions",
+]
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """What the dynamics GP of one episode is fitted on.
+
+    Attributes
+    ----------
+    inputs : (n, d_z + F) model inputs ``[z[model_inputs], u]``
+    targets : (n, D) state deltas
+    init_log_hyp : optional (d_z + F + 2, D) starting hyper-parameters for the fit
+    n_prototypes : how many of the ``n`` rows are synthetic (prototypes)
+    """
+
+    inputs: np.ndarray
+    targets: np.ndarray
+    init_log_hyp: np.ndarray | None = None
+    n_prototypes: int = 0
+
+
+#: ``training_set(real_inputs, real_targets, episode) -> TrainingData``
+TrainingSetFn = Callable[[np.ndarray, np.ndarray, int], TrainingData]
+
+
+@dataclass(frozen=True)
+class LearnerOptions:
+    """Settings of a learning run.
+
+    Attributes
+    ----------
+    episodes : int
+        Controlled episodes after the initial one(s).
+    initial_episodes : int
+        Episodes with uniformly random actions before learning (when no initial policy
+        parameters are given to :meth:`Learner.run`; with them, one episode runs that policy).
+    horizon : int or None
+        Planning horizon in steps (default: the plant's ``episode_steps``).
+    episode_steps : int or None
+        Steps of each real episode (default: the plant's ``episode_steps``).
+    policy : str
+        ``"rbf"`` (paper eq. 8) or ``"linear"``.
+    n_basis : int
+        Number of RBF basis functions.
+    gp : GPFitOptions
+    search : SearchOptions
+    warm_start_hyperparameters : bool
+        Start each episode's GP fit from the previous episode's hyper-parameters.
+    """
+
+    episodes: int = 5
+    initial_episodes: int = 1
+    horizon: int | None = None
+    episode_steps: int | None = None
+    policy: str = "rbf"
+    n_basis: int = 10
+    gp: GPFitOptions = field(default_factory=GPFitOptions)
+    search: SearchOptions = field(default_factory=SearchOptions)
+    warm_start_hyperparameters: bool = True
+
+    def __post_init__(self) -> None:
+        if self.episodes < 0:
+            raise ValueError(f"LearnerOptions.episodes must be >= 0, got {self.episodes}")
+        if self.initial_episodes < 1:
+            raise ValueError("LearnerOptions.initial_episodes must be >= 1")
+        for name in ("horizon", "episode_steps"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"LearnerOptions.{name} must be a positive number of steps, "
+                                 f"got {v}")
+        if self.policy not in ("rbf", "linear"):
+            raise ValueError(f"LearnerOptions.policy must be 'rbf' or 'linear', got "
+                             f"{self.policy!r}")
+        if self.n_basis < 1:
+            raise ValueError(f"LearnerOptions.n_basis must be >= 1, got {self.n_basis}")
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One episode of interaction with the real plant.
+
+    Attributes
+    ----------
+    episode : int, 0 for the first (initial) episode
+    kind : str, ``"random"``, ``"given-policy"`` or ``"policy"``
+    reward : float, sum of the plant's rewards ``r(x_1) + ... + r(x_T)``
+    predicted_return : float, the model's expected return of the policy run (NaN if none)
+    n_real : int, real transitions the model of this episode was fitted on
+    n_prototypes : int, synthetic transitions in that model's training set
+    fit_seconds, search_seconds, interaction_seconds : float
+    search_status : str, IPOPT's status ("" for episodes without a search)
+    states : (T+1, D), actions : (T, F), rewards : (T,)
+    """
+
+    episode: int
+    kind: str
+    reward: float
+    predicted_return: float
+    n_real: int
+    n_prototypes: int
+    fit_seconds: float
+    search_seconds: float
+    interaction_seconds: float
+    search_status: str
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+
+
+@dataclass
+class LearningLog:
+    """All episodes of a run, the final policy and the final dynamics model."""
+
+    plant_name: str
+    records: list[EpisodeRecord]
+    policy: Policy
+    theta: np.ndarray
+    model: GPModel | None
+    spec: RolloutSpec
+
+    @property
+    def rewards(self) -> np.ndarray:
+        """(episodes + 1,) real reward per episode."""
+        return np.array([r.reward for r in self.records])
+
+    def inputs_targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """All real transitions as model inputs and state deltas."""
+        parts = [transitions(self.spec, r.states, r.actions) for r in self.records]
+        return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
+
+    def summary(self) -> list[dict]:
+        """A JSON-friendly row per episode (no trajectories)."""
+        keys = ("episode", "kind", "reward", "predicted_return", "n_real", "n_prototypes",
+                "fit_seconds", "search_seconds", "interaction_seconds", "search_status")
+        return [{k: getattr(r, k) for k in keys} for r in self.records]
+
+
+def transitions(spec: RolloutSpec, states: np.ndarray, actions: np.ndarray):
+    """Model inputs ``[z(x_t)[model_inputs], u_t]`` and targets ``x_{t+1} - x_t``.
+
+    Parameters
+    ----------
+    states : (T+1, D), actions : (T, F)
+
+    Returns
+    -------
+    inputs (T, d_z + F), targets (T, D)
+    """
+    X = np.asarray(states, float)
+    U = np.asarray(actions, float).reshape(len(X) - 1, -1)
+    return np.hstack([augmented_inputs(spec, X[:-1]), U]), X[1:] - X[:-1]
+
+
+def run_episode(plant, rng: np.random.Generator, steps: int,
+                controller: Callable[[np.ndarray], np.ndarray]):
+    """Run one episode from a fresh initial state.
+
+    Returns
+    -------
+    states (steps+1, D), actions (steps, F), rewards (steps,)
+    """
+    x = plant.reset(rng)
+    X, U, R = [x], [], []
+    for _ in range(steps):
+        u = plant.clip_action(controller(x))
+        x = plant.step(u)
+        X.append(x)
+        U.append(u)
+        R.append(plant.reward(x))
+    return np.array(X), np.array(U), np.array(R)
+
+
+def initial_input_distribution(spec: RolloutSpec, m0: np.ndarray, s0: np.ndarray):
+    """Mean and covariance of the policy input ``z[model_inputs]`` at ``x0 ~ N(m0, s0)``."""
+    m0 = np.asarray(m0, float)
+    s0 = np.asarray(s0, float)
+    if spec.angle_indices:
+        Mt, Vt, Ct = trig_moments(m0, s0, spec.angle_indices)
+        sc = s0 @ Ct
+        ma = np.concatenate([m0, Mt])
+        sa = np.block([[s0, sc], [sc.T, Vt]])
+    else:
+        ma, sa = m0, s0
+    mi = list(spec.model_inputs)
+    return ma[mi], sa[np.ix_(mi, mi)]
+
+
+def _real_only(inputs: np.ndarray, targets: np.ndarray, episode: int) -> TrainingData:
+    return TrainingData(inputs=inputs, targets=targets)
+
+
+class Learner:
+    """PILCO on a plant: the engine under Trapper Keeper, QTL and the baselines.
+
+    Parameters
+    ----------
+    plant : models.base.Plant
+    options : LearnerOptions
+    training_set : optional hook ``(real_inputs, real_targets, episode) -> TrainingData``
+    on_episode : optional callback receiving each :class:`EpisodeRecord` (progress display)
+    """
+
+    def __init__(self, plant, options: LearnerOptions | None = None,
+                 training_set: TrainingSetFn | None = None,
+                 on_episode: Callable[[EpisodeRecord], None] | None = None) -> None:
+        self.plant = plant
+        self.options = options or LearnerOptions()
+        o = self.options
+        self.spec = RolloutSpec.from_plant(plant, horizon=o.horizon)
+        self.steps = o.episode_steps or plant.episode_steps
+        d = len(self.spec.model_inputs)
+        if o.policy == "rbf":
+            self.policy: Policy = RBFPolicy.for_bounds(d, plant.action_low, plant.action_high,
+                                                       n_basis=o.n_basis)
+        else:
+            self.policy = LinearPolicy.for_bounds(d, plant.action_low, plant.action_high)
+        self.training_set = training_set or _real_only
+        self.on_episode = on_episode
+
+    def initial_theta(self, rng: np.random.Generator) -> np.ndarray:
+        """Random initial policy parameters around the initial-state distribution."""
+        mz, sz = initial_input_distribution(self.spec, self.plant.initial_mean,
+                                            self.plant.initial_cov)
+        return self.policy.initial_params(rng, mz, sz)
+
+    def _controller(self, theta):
+        def act(x):
+            return self.policy.action(theta, augmented_inputs(self.spec, x)[0])
+        return act
+
+    def _record(self, records, **kw) -> None:
+        rec = EpisodeRecord(**kw)
+        records.append(rec)
+        if self.on_episode is not None:
+            self.on_episode(rec)
+
+    def run(self, rng: np.random.Generator, theta0: np.ndarray | None = None) -> LearningLog:
+        """Run the whole loop.
+
+        Parameters
+        ----------
+        rng : numpy Generator (initial states, random actions, policy initialisation)
+        theta0 : optional initial policy parameters (e.g. the source task's policy):
+            the first episode runs it instead of random actions, and the search starts there.
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("run needs a numpy.random.Generator")
+        o, plant = self.options, self.plant
+        records: list[EpisodeRecord] = []
+        if theta0 is None:
+            theta = self.initial_theta(rng)
+            low, high = plant.action_low, plant.action_high
+            for _ in range(o.initial_episodes):
+                t0 = time.perf_counter()
+                X, U, R = run_episode(plant, rng, self.steps,
+                                      lambda x: rng.uniform(low, high))
+                self._record(records, episode=len(records), kind="random",
+                             reward=float(R.sum()), predicted_return=float("nan"), n_real=0,
+                             n_prototypes=0, fit_seconds=0.0, search_seconds=0.0,
+                             interaction_seconds=time.perf_counter() - t0, search_status="",
+                             states=X, actions=U, rewards=R)
+        else:
+            theta = np.asarray(theta0, float).reshape(-1)
+            if theta.size != self.policy.n_params:
+                raise ValueError(f"theta0 must have {self.policy.n_params} entries")
+            t0 = time.perf_counter()
+            X, U, R = run_episode(plant, rng, self.steps, self._controller(theta))
+            self._record(records, episode=0, kind="given-policy", reward=float(R.sum()),
+                         predicted_return=float("nan"), n_real=0, n_prototypes=0,
+                         fit_seconds=0.0, search_seconds=0.0,
+                         interaction_seconds=time.perf_counter() - t0, search_status="",
+                         states=X, actions=U, rewards=R)
+
+        model = None
+        log_hyp = None
+        m0, s0 = plant.initial_mean, plant.initial_cov
+        for _ in range(o.episodes):
+            parts = [transitions(self.spec, r.states, r.actions) for r in records]
+            Xr = np.vstack([p[0] for p in parts])
+            Yr = np.vstack([p[1] for p in parts])
+            data = self.training_set(Xr, Yr, len(records))
+            init = data.init_log_hyp
+            if init is None and o.warm_start_hyperparameters:
+                init = log_hyp
+            t0 = time.perf_counter()
+            model = fit_gp(data.inputs, data.targets, o.gp, init_log_hyp=init)
+            log_hyp = model.log_hyp
+            t_fit = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            search = PolicySearch(DynamicsData.from_model(model), self.policy, self.spec,
+                                  o.search)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", SearchWarning)  # status is recorded below
+                res = search.solve(theta, m0, s0, rng)
+            theta = res.theta
+            t_search = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            X, U, R = run_episode(plant, rng, self.steps, self._controller(theta))
+            self._record(records, episode=len(records), kind="policy", reward=float(R.sum()),
+                         predicted_return=res.expected_return, n_real=len(Xr),
+                         n_prototypes=data.n_prototypes, fit_seconds=t_fit,
+                         search_seconds=t_search, interaction_seconds=time.perf_counter() - t0,
+                         search_status=res.status, states=X, actions=U, rewards=R)
+        return LearningLog(plant_name=plant.name, records=records, policy=self.policy,
+                           theta=theta, model=model, spec=self.spec)
