@@ -144,56 +144,83 @@ EXPORT int XCAT(XCAT(fwd1_, NAME), _work)(casadi_int* a, casadi_int* r, casadi_i
 }
 
 /* ------------------------------------------------------------------ adjoint */
+/* Columns j are processed in blocks of JB so that the n x K adjoint of A is swept once
+   per block rather than once per column (the loop is memory-bound otherwise). */
+#define JB 8
 EXPORT int XCAT(adj1_, NAME)(const double** arg, double** res, casadi_int* iw, double* w,
                              int mem) {
   const double *A = IN(arg[0]), *B = IN(arg[1]), *u = IN(arg[2]), *v = IN(arg[3]),
                *W = IN(arg[4]);
   const double seed = arg[6] ? arg[6][0] : 0.0;
-  /* work: e (N), g (N), then scratch for unrequested rA (N K) and ru (N) */
-  double* e = w;
-  double* g = w + N;
-  double* rA = res[0] ? res[0] : w + 2 * N;
-  double* ru = res[2] ? res[2] : w + 2 * N + N * K;
+  /* work: g (JB N), then scratch for unrequested rA (N K) and ru (N) */
+  double* g = w;
+  double* rA = res[0] ? res[0] : w + JB * N;
+  double* ru = res[2] ? res[2] : w + JB * N + N * K;
   double* rB = res[1];
   double* rv = res[3];
   double* rW = res[4];
   memset(rA, 0, sizeof(double) * N * K);
   memset(ru, 0, sizeof(double) * N);
-  for (casadi_int j = 0; j < N; ++j) {
-    double bj[K];
-    for (int k = 0; k < K; ++k) bj[k] = B[j + k * N];
-    const double c = v[j];
-    const double* Wj = W + j * N;
+  for (casadi_int j0 = 0; j0 < N; j0 += JB) {
+    const int nb = (N - j0 < JB) ? (int)(N - j0) : JB;
+    double bj[JB][K];
+    for (int jj = 0; jj < nb; ++jj) {
+      const casadi_int j = j0 + jj;
+      for (int k = 0; k < K; ++k) bj[jj][k] = B[j + k * N];
+      const double c = v[j];
+      const double* Wj = W + j * N;
+      double* gj = g + jj * N;
 #pragma omp simd
-    for (casadi_int i = 0; i < N; ++i) {
-      double t = u[i] + c;
-      for (int k = 0; k < K; ++k) t += A[i + k * N] * bj[k];
-      e[i] = exp(t);
-    }
-    double gv = 0.0;
+      for (casadi_int i = 0; i < N; ++i) {
+        double t = u[i] + c;
+        for (int k = 0; k < K; ++k) t += A[i + k * N] * bj[jj][k];
+        gj[i] = exp(t);
+      }
+      if (rW) {
+        double* rWj = rW + j * N;
+#pragma omp simd
+        for (casadi_int i = 0; i < N; ++i) rWj[i] = seed * gj[i];
+      }
+      double gv = 0.0;
 #pragma omp simd reduction(+:gv)
-    for (casadi_int i = 0; i < N; ++i) {
-      g[i] = seed * Wj[i] * e[i];
-      ru[i] += g[i];
-      gv += g[i];
+      for (casadi_int i = 0; i < N; ++i) {
+        gj[i] *= seed * Wj[i];
+        ru[i] += gj[i];
+        gv += gj[i];
+      }
+      if (rv) rv[j] = gv;
     }
-    if (rW) {
-      double* rWj = rW + j * N;
-#pragma omp simd
-      for (casadi_int i = 0; i < N; ++i) rWj[i] = seed * e[i];
-    }
-    if (rv) rv[j] = gv;
     for (int k = 0; k < K; ++k) {
       const double* Ak = A + k * N;
       double* rAk = rA + k * N;
-      const double bk = bj[k];
-      double acc = 0.0;
-#pragma omp simd reduction(+:acc)
-      for (casadi_int i = 0; i < N; ++i) {
-        rAk[i] += g[i] * bk;
-        acc += g[i] * Ak[i];
+      double acc[JB] = {0};
+      if (nb == JB) {  /* one sweep over rA for the whole block */
+        double bk[JB];
+        for (int jj = 0; jj < JB; ++jj) bk[jj] = bj[jj][k];
+#pragma omp simd reduction(+:acc[:JB])
+        for (casadi_int i = 0; i < N; ++i) {
+          double t = 0.0;
+          for (int jj = 0; jj < JB; ++jj) {
+            const double gi = g[jj * N + i];
+            t += gi * bk[jj];
+            acc[jj] += gi * Ak[i];
+          }
+          rAk[i] += t;
+        }
+      } else {
+        for (int jj = 0; jj < nb; ++jj) {
+          const double* gj = g + jj * N;
+          const double bk = bj[jj][k];
+          double a = 0.0;
+#pragma omp simd reduction(+:a)
+          for (casadi_int i = 0; i < N; ++i) {
+            rAk[i] += gj[i] * bk;
+            a += gj[i] * Ak[i];
+          }
+          acc[jj] = a;
+        }
       }
-      if (rB) rB[j + k * N] = acc;
+      if (rB) for (int jj = 0; jj < nb; ++jj) rB[j0 + jj + k * N] = acc[jj];
     }
   }
   return 0;
@@ -209,7 +236,7 @@ EXPORT const casadi_int* XCAT(XCAT(adj1_, NAME), _sparsity_out)(casadi_int i) {
 }
 EXPORT int XCAT(XCAT(adj1_, NAME), _work)(casadi_int* a, casadi_int* r, casadi_int* iw,
                                           casadi_int* w) {
-  if (a) *a = 7; if (r) *r = 5; if (iw) *iw = 0; if (w) *w = 3 * N + N * K; return 0;
+  if (a) *a = 7; if (r) *r = 5; if (iw) *iw = 0; if (w) *w = JB * N + N * K + N; return 0;
 }
 """
 
