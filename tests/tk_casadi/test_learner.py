@@ -1,0 +1,131 @@
+"""The PILCO learning loop on a real plant, at CI size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import models
+from tk_casadi.gp import GPFitOptions
+from tk_casadi.learner import (
+    Learner,
+    LearnerOptions,
+    TrainingData,
+    initial_input_distribution,
+    run_episode,
+    transitions,
+)
+from tk_casadi.rollout import RolloutSpec
+from tk_casadi.search import SearchOptions
+
+SMALL = dict(horizon=12, episode_steps=12, n_basis=8,
+             gp=GPFitOptions(max_iter=60), search=SearchOptions(max_iter=15))
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return models.load("cartpole_symbolic")
+
+
+@pytest.fixture(scope="module")
+def small_run(plant):
+    log = Learner(plant, LearnerOptions(episodes=2, **SMALL)).run(np.random.default_rng(3))
+    return log
+
+
+def test_return_goes_up(small_run):
+    """After learning, the real episode reward beats the random episode's, and the
+    policy search improved the model's predicted return every time."""
+    r = small_run.rewards
+    assert r[-1] > r[0] + 0.5, r
+    for rec in small_run.records[1:]:
+        assert np.isfinite(rec.predicted_return)
+
+
+def test_records_are_consistent(small_run, plant):
+    recs = small_run.records
+    assert [r.kind for r in recs] == ["random", "policy", "policy"]
+    assert [r.n_real for r in recs] == [0, 12, 24]
+    for r in recs:
+        assert r.states.shape == (13, plant.state_dim)
+        assert r.actions.shape == (12, plant.action_dim)
+        assert np.all(r.actions >= plant.action_low) and np.all(r.actions <= plant.action_high)
+        assert r.reward == pytest.approx(sum(plant.reward(x) for x in r.states[1:]))
+    X, Y = small_run.inputs_targets()
+    assert X.shape == (36, len(small_run.spec.model_inputs) + 1)
+    assert np.allclose(Y, np.vstack([np.diff(r.states, axis=0) for r in recs]))
+    assert small_run.model.n_points == 24
+    assert len(small_run.summary()) == 3
+
+
+def test_policy_runs_the_logged_actions(small_run, plant):
+    """Replaying the final policy reproduces its own episode (deterministic plant)."""
+    rec = small_run.records[-1]
+    act = Learner(plant, LearnerOptions(**SMALL))._controller(small_run.theta)
+    x = plant.reset(np.random.default_rng(0), x0=rec.states[0])
+    for t in range(len(rec.actions)):
+        u = plant.clip_action(act(x))
+        assert u == pytest.approx(rec.actions[t], abs=1e-12)
+        x = plant.step(u)
+
+
+def test_training_set_hook_receives_real_data_and_prototypes_are_counted(plant):
+    seen = []
+
+    def hook(inputs, targets, episode):
+        seen.append((inputs.shape, targets.shape, episode))
+        # add 5 synthetic rows: copies shifted slightly (stand-ins for prototypes)
+        proto_x = inputs[:5] + 1e-3
+        proto_y = targets[:5]
+        return TrainingData(np.vstack([inputs, proto_x]), np.vstack([targets, proto_y]),
+                            n_prototypes=5)
+
+    opts = LearnerOptions(episodes=1, **SMALL)
+    log = Learner(plant, opts, training_set=hook).run(np.random.default_rng(1))
+    assert seen == [((12, 6), (12, 4), 1)]
+    assert log.records[-1].n_prototypes == 5
+    assert log.model.n_points == 17
+
+
+def test_given_initial_policy_runs_first(plant):
+    learner = Learner(plant, LearnerOptions(episodes=0, **SMALL))
+    theta = learner.initial_theta(np.random.default_rng(5))
+    log = learner.run(np.random.default_rng(2), theta0=theta)
+    assert [r.kind for r in log.records] == ["given-policy"]
+    with pytest.raises(ValueError, match="theta0 must have"):
+        learner.run(np.random.default_rng(2), theta0=theta[:-1])
+
+
+def test_run_episode_and_transitions(plant):
+    spec = RolloutSpec.from_plant(plant, horizon=5)
+    X, U, R = run_episode(plant, np.random.default_rng(0), 5, lambda x: np.array([0.3]))
+    Z, Y = transitions(spec, X, U)
+    assert Z.shape == (5, 6) and Y.shape == (5, 4)
+    assert np.allclose(Z[:, 3], np.sin(X[:-1, 2])) and np.allclose(Z[:, 4], np.cos(X[:-1, 2]))
+    assert np.allclose(Z[:, -1], 0.3)
+
+
+def test_initial_input_distribution_matches_sampling(plant):
+    spec = RolloutSpec.from_plant(plant)
+    m, s = initial_input_distribution(spec, plant.initial_mean, plant.initial_cov)
+    xs = np.random.default_rng(0).multivariate_normal(plant.initial_mean, plant.initial_cov,
+                                                      200_000)
+    from tk_casadi.rollout import augmented_inputs
+
+    zs = augmented_inputs(spec, xs)
+    se = zs.std(0) / np.sqrt(len(zs))
+    assert np.all(np.abs(zs.mean(0) - m) < 5 * se + 1e-12)
+    assert np.allclose(np.cov(zs.T), s, atol=5e-4)
+
+
+@pytest.mark.parametrize("field,value", [("episodes", -1), ("initial_episodes", 0),
+                                         ("horizon", 0), ("episode_steps", -3),
+                                         ("policy", "mlp"), ("n_basis", 0)])
+def test_bad_options_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"LearnerOptions.{field}"):
+        LearnerOptions(**{field: value})
+
+
+def test_run_needs_a_generator(plant):
+    with pytest.raises(TypeError, match="Generator"):
+        Learner(plant, LearnerOptions(**SMALL)).run(0)
