@@ -95,6 +95,12 @@ class Policy(abc.ABC):
     def _unsquashed_action(self, theta, x):
         """Unsquashed action (F,1) at a deterministic input ``x`` (d,1)."""
 
+    def _check_theta(self, theta) -> None:
+        """Raise ValueError unless ``theta`` (numbers or symbols) has n_params entries."""
+        size = theta.numel() if isinstance(theta, (ca.DM, ca.SX, ca.MX)) else np.size(theta)
+        if size != self.n_params:
+            raise ValueError(f"expected {self.n_params} parameters, got {size}")
+
     def moments(self, theta, m, s):
         """Moments of the squashed action at ``x ~ N(m, s)``.
 
@@ -107,6 +113,7 @@ class Policy(abc.ABC):
         -------
         M : (F, 1), S : (F, F), C : (d, F) = ``inv(s) cov[x, u]``
         """
+        self._check_theta(theta)
         Ma, Sa, Ca = self._unsquashed_moments(theta, m, s)
         M, S, C2 = _squash_graph(Ma, Sa, ca.DM(self.u_max))
         return M + ca.DM(self.u_offset), S, ca.mtimes(Ca, C2)
@@ -125,6 +132,9 @@ class Policy(abc.ABC):
 
     def action(self, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Squashed action (F,) at input ``x`` (d,) with numeric parameters."""
+        self._check_theta(theta)
+        if np.size(x) != self.input_dim:
+            raise ValueError(f"x must have {self.input_dim} entries, got {np.size(x)}")
         return np.asarray(self.action_function()(theta, x)).reshape(-1)
 
 
