@@ -49,7 +49,8 @@ class RolloutSpec:
     def __post_init__(self) -> None:
         if self.state_dim < 1:
             raise ValueError(f"RolloutSpec.state_dim must be positive, got {self.state_dim}")
-        if int(self.horizon) < 1:
+        if isinstance(self.horizon, bool) or int(self.horizon) != self.horizon \
+                or int(self.horizon) < 1:
             raise ValueError(f"RolloutSpec.horizon must be a positive number of steps, "
                              f"got {self.horizon}")
         D1 = self.aug_dim

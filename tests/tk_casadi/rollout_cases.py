@@ -44,45 +44,58 @@ def cartpole_spec(horizon: int, angles: tuple[int, ...] = ANGLES) -> RolloutSpec
     """The cart-pole reward (tip distance, width 0.25 m) around :data:`CART_TARGET`."""
     plant = models.load("cartpole_symbolic")
     W = plant.reward_spec.W
-    if not angles:  # the same tip reward linearised: no (sin, cos) rows
-        C = np.array([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    if not angles:  # a reward on the raw state instead: cart position plus pole angle
+        C = np.array([[1.0, 0.0, 1.0, 0.0]])
         W = C.T @ C / plant.reward_spec.width**2
     return RolloutSpec(state_dim=STATE_DIM, angle_indices=angles, horizon=horizon,
                        reward_W=W, reward_target=augment_angles(CART_TARGET, angles))
 
 
 @cache
-def transitions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(X (n, 4), U (n, 1), dX (n, 4))``: noisy deltas of the cart-pole step."""
+def transitions() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(X (n, 4), U (n, 1), dX (n, 4), dX_noisy (n, 4))``: deltas of the cart-pole step,
+    exact and with :data:`TARGET_NOISE` added."""
     plant = models.load("cartpole_symbolic")
     rng = np.random.default_rng(20240603)
     X = rng.standard_normal((N_TRAIN, STATE_DIM)) * TRAIN_STD
     U = rng.uniform(-1.0, 1.0, size=(N_TRAIN, 1))
-    Xn = np.array(plant.step_function.map(N_TRAIN)(X.T, U.T)).T
-    dX = Xn - X + TARGET_NOISE * rng.standard_normal(X.shape)
-    return X, U, dX
+    dX = np.array(plant.step_function.map(N_TRAIN)(X.T, U.T)).T - X
+    return X, U, dX, dX + TARGET_NOISE * rng.standard_normal(X.shape)
 
 
 @cache
 def cartpole_model(angles: tuple[int, ...] = ANGLES) -> GPModel:
-    """GP on ``[z[model_inputs], u]`` of :func:`transitions`.
+    """GP on ``[z[model_inputs], u] -> noisy deltas`` of :func:`transitions`.
 
     With the angle: fitted by :func:`fit_gp` (once per session). Without angles (raw
     ``theta`` as an input): PILCO's initial hyper-parameters (input stds as length-scales,
     target std as signal std, a tenth of it as noise), which needs no fitting.
     """
-    X, U, dX = transitions()
+    X, U, _, dX = transitions()
     Z = np.hstack([augmented_inputs(cartpole_spec(1, angles), X), U])
     if angles:
         return fit_gp(Z, dX)
     return GPModel.from_data(Z, dX, initial_log_hyp(Z, dX))
 
 
+@cache
+def near_deterministic_model() -> GPModel:
+    """The fitted model's length-scales and signal stds on the exact deltas, with a noise
+    std of 1e-3: its latent variance near the data is small (kappa(K) ~ 1.5e3)."""
+    X, U, dX, _ = transitions()
+    Z = np.hstack([augmented_inputs(cartpole_spec(1), X), U])
+    log_hyp = np.array(cartpole_model().log_hyp)
+    log_hyp[-1] = np.log(1e-3)
+    return GPModel.from_data(Z, dX, log_hyp)
+
+
 def cartpole_data(angles: tuple[int, ...] = ANGLES) -> DynamicsData:
+    """:func:`cartpole_model` as the rollout embeds it."""
     return DynamicsData.from_model(cartpole_model(angles))
 
 
 def rbf_policy(n_basis: int = 4, angles: tuple[int, ...] = ANGLES) -> RBFPolicy:
+    """An RBF policy on ``z[model_inputs]`` with actions in [-1, 1]."""
     spec = cartpole_spec(1, angles)
     return RBFPolicy.for_bounds(len(spec.model_inputs), [-1.0], [1.0], n_basis=n_basis)
 

@@ -1,0 +1,323 @@
+"""Tests of :mod:`tk_casadi.rollout`: the Gaussian propagation through policy and GP.
+
+Set-up (:mod:`tests.tk_casadi.rollout_cases`): a GP fitted on 40 noisy cart-pole
+transitions, an RBF policy with 4 basis functions, horizons of 5-8 steps.
+
+Tolerances and why:
+
+* CasADi vs the independent NumPy rollout (``benchmarks.numpy_rollout``), with and without
+  the compiled pair kernel, and kernel vs pure MX: ``rtol = 1e-9``. For the covariances the
+  absolute floor is 1e-9 times the largest entry: the GP covariance is a difference of
+  terms of size ``alpha^2 + |beta|_1^2`` (~1e4 here), so two evaluations that sum in a
+  different order (or with the kernel's ``-ffast-math``) differ by ~1e-10 absolute in the
+  small entries; a formula error shows up at O(1).
+* Monte-Carlo (1e5 samples): within 5 standard errors
+  estimated from the samples. One step is exact moment matching only when the GP input
+  ``[z, u]`` is Gaussian: no angles and a constant action. With the angle's (sin, cos) and
+  a state-dependent policy the GP sees a non-Gaussian input that moment matching treats as
+  Gaussian; that error is O(s^2) against an MC error of O(s^0.5), so the full case is run at
+  a state std of 0.02 (at std 0.1 its covariance is off by ~30 standard errors, at 0.05 by
+  ~8). Over a horizon the same holds step after step, so the multi-step check uses a gentle
+  policy, std 0.02, 5 steps and a near-noise-free GP (at std 0.05 step 4 is off by ~8).
+* Gradient vs central differences: the return carries ~1e-10 of rounding noise (above), so
+  Richardson-extrapolated central differences with ``h = 2e-3`` (truncation O(h^4), noise
+  ~1e-7); tolerance ``1e-6`` of the largest component, plus ``rtol = 1e-5``.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import models
+from benchmarks.numpy_rollout import np_expected_return, np_step
+from tests.tk_casadi.rollout_cases import (
+    M0,
+    S0,
+    STATE_DIM,
+    action_np,
+    assert_mc,
+    cartpole_data,
+    cartpole_model,
+    cartpole_spec,
+    cov_samples,
+    near_deterministic_model,
+    rbf_policy,
+    rbf_theta,
+)
+from tk_casadi import fastkernel
+from tk_casadi.policy import LinearPolicy, LinearPolicyParams
+from tk_casadi.rollout import (
+    DynamicsData,
+    RolloutSpec,
+    augmented_inputs,
+    build_return_function,
+    build_step_function,
+)
+
+RTOL = 1e-9
+
+
+def assert_close(actual, expected, rtol: float = RTOL):
+    """``rtol`` with an absolute floor of ``rtol`` times the largest entry (see module)."""
+    actual, expected = np.asarray(actual, float), np.asarray(expected, float)
+    assert actual.shape == expected.shape
+    np.testing.assert_allclose(actual, expected, rtol=rtol,
+                               atol=rtol * float(np.max(np.abs(expected))))
+
+
+def linear_policy(theta_seed: int | None, angles=(2,)):
+    """A linear policy on ``z[model_inputs]``; constant (``W = 0``) without a seed."""
+    d = len(cartpole_spec(1, angles).model_inputs)
+    policy = LinearPolicy.for_bounds(d, [-1.0], [1.0])
+    if theta_seed is None:
+        params = LinearPolicyParams(W=np.zeros((1, d)), b=np.array([0.7]))
+    else:
+        params = LinearPolicyParams(W=np.random.default_rng(theta_seed).normal(size=(1, d)),
+                                    b=np.array([0.2]))
+    return policy, policy.flatten(params)
+
+
+def setup(name: str):
+    """``(data, policy, theta, angles)`` of a named case."""
+    if name == "angle+rbf":
+        policy = rbf_policy(4)
+        return cartpole_data(), policy, rbf_theta(policy, 1), (2,)
+    if name == "angle+linear":
+        return (cartpole_data(),) + linear_policy(3) + ((2,),)
+    if name == "no angle+rbf":
+        policy = rbf_policy(4, angles=())
+        return cartpole_data(()), policy, rbf_theta(policy, 2, angles=()), ()
+    raise KeyError(name)
+
+
+def initial_distribution(which: str):
+    if which == "initial":
+        return M0, S0
+    A = np.random.default_rng(11).normal(size=(STATE_DIM, STATE_DIM))
+    return np.array([0.2, -0.3, 0.1, 0.5]), 0.05 * A @ A.T
+
+
+def step_numbers(step, m, s, theta):
+    m1, s1, r1 = step(m, s, theta)
+    return np.array(m1).reshape(-1), np.array(s1), float(r1)
+
+
+@pytest.fixture(scope="module")
+def kernel_available():
+    data = cartpole_data()
+    if fastkernel.pair_kernel(*data.inputs.shape) is None:
+        pytest.skip("the compiled pair kernel could not be built here")
+
+
+# ------------------------------------------------------------ CasADi == NumPy
+@pytest.mark.parametrize("use_kernel", [True, False])
+@pytest.mark.parametrize("which", ["initial", "correlated"])
+@pytest.mark.parametrize("case", ["angle+rbf", "angle+linear", "no angle+rbf"])
+def test_step_matches_numpy_reference(case, which, use_kernel):
+    data, policy, theta, angles = setup(case)
+    spec = cartpole_spec(1, angles)
+    m, s = initial_distribution(which)
+    m1, s1, r1 = step_numbers(build_step_function(data, policy, spec, use_kernel), m, s, theta)
+    m_ref, s_ref = np_step(data, policy, spec, theta, m, s)
+    r_ref, _ = np_expected_return(data, policy, spec, theta, m, s)  # horizon 1
+    assert_close(m1, m_ref)
+    assert_close(s1, s_ref)
+    assert_close(r1, r_ref)
+
+
+@pytest.mark.parametrize("use_kernel", [True, False])
+@pytest.mark.parametrize("which", ["initial", "correlated"])
+def test_return_matches_numpy_reference(which, use_kernel):
+    data, policy, theta, angles = setup("angle+rbf")
+    spec = cartpole_spec(6, angles)
+    m, s = initial_distribution(which)
+    J, means, variances = build_return_function(data, policy, spec, use_kernel=use_kernel)(
+        theta, m, s)
+    J_ref, means_ref = np_expected_return(data, policy, spec, theta, m, s)
+    assert variances.shape == (STATE_DIM, spec.horizon)
+    assert_close(float(J), J_ref)
+    assert_close(np.array(means).T, means_ref)
+
+
+def test_kernel_graph_equals_pure_mx(kernel_available):
+    data, policy, theta, angles = setup("angle+rbf")
+    spec = cartpole_spec(5, angles)
+    m, s = initial_distribution("correlated")
+    th = ca.MX.sym("theta", policy.n_params)
+    outs = []
+    for use_kernel in (True, False):
+        R = build_return_function(data, policy, spec, use_kernel=use_kernel)
+        J, _, variances = R(th, m, s)
+        fn = ca.Function("f", [th], [J, variances, ca.gradient(J, th)])
+        outs.append([np.array(v) for v in fn(theta)])
+    for with_kernel, pure in zip(*outs, strict=True):
+        assert_close(with_kernel, pure)
+
+
+def test_step_function_interface():
+    data, policy, theta, angles = setup("angle+rbf")
+    step = build_step_function(data, policy, cartpole_spec(1, angles), use_kernel=False)
+    assert step.name_in() == ["m", "s", "theta"]
+    assert step.name_out() == ["m_next", "s_next", "r_next"]
+    # pure MX: serialisable and identical after a round trip
+    again = ca.Function.deserialize(step.serialize())
+    m, s = initial_distribution("correlated")
+    for a, b in zip(step_numbers(step, m, s, theta), step_numbers(again, m, s, theta),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# ------------------------------------------------------------- Monte-Carlo
+def mc_transition(model, policy, theta, spec, X, rng=None):
+    """One step of the process the rollout approximates, for samples X (N, D):
+    ``x' = x + mu(z, u) [+ eps]`` with ``u`` the deterministic policy and ``eps`` the GP's
+    latent std times N(0, I) when ``rng`` is given. Also returns the latent variances."""
+    Z = augmented_inputs(spec, X)
+    U = action_np(policy, theta, Z)
+    mu, var = model.predict(np.hstack([Z, U]))
+    Xn = X + mu
+    if rng is not None:
+        Xn = Xn + np.sqrt(var) * rng.standard_normal(Xn.shape)
+    return Xn, var
+
+
+@pytest.mark.parametrize(("case", "std"), [("exact", 0.2), ("angle+rbf", 0.02)])
+def test_one_step_moments_match_monte_carlo(case, std):
+    """Mean: ``E[x + mu(x)]``; covariance by the law of total variance:
+    ``Cov[x + mu(x)] + diag E[sigma^2(x)]`` (latent variance, independent outputs)."""
+    if case == "exact":  # Gaussian GP input: no angles, constant action
+        angles = ()
+        model = cartpole_model(())
+        policy, theta = linear_policy(None, angles)
+    else:
+        angles = (2,)
+        model = cartpole_model()
+        policy = rbf_policy(4)
+        theta = rbf_theta(policy, 1)
+    spec = cartpole_spec(1, angles)
+    m = np.array([0.1, -0.2, 0.05, 0.3])
+    s = std**2 * (np.eye(STATE_DIM) + 0.3 * np.ones((STATE_DIM, STATE_DIM)))
+    step = build_step_function(DynamicsData.from_model(model), policy, spec)
+    m1, s1, _ = step_numbers(step, m, s, theta)
+    X = np.random.default_rng(21).multivariate_normal(m, s, size=100_000)
+    Y, var = mc_transition(model, policy, theta, spec, X)
+    assert_mc(m1, Y, "next-state mean")
+    assert_mc(s1, cov_samples(Y) + var[:, :, None] * np.eye(STATE_DIM), "next-state covariance")
+
+
+def test_horizon_means_match_monte_carlo():
+    model = near_deterministic_model()
+    policy = rbf_policy(4)
+    theta = rbf_theta(policy, 1, target_scale=0.1)
+    H, N = 5, 100_000
+    spec = cartpole_spec(H)
+    s0 = 0.02**2 * np.eye(STATE_DIM)
+    R = build_return_function(DynamicsData.from_model(model), policy, spec)
+    _, means, _ = R(theta, M0, s0)
+    means = np.array(means)
+    rng = np.random.default_rng(31)
+    X = rng.multivariate_normal(M0, s0, size=N)
+    moved = 0.0
+    for t in range(H):
+        X, _ = mc_transition(model, policy, theta, spec, X, rng)
+        assert_mc(means[:, t], X, f"mean at step {t + 1}")
+        moved = max(moved, float(np.max(np.abs(means[:, t] - M0))))
+    assert moved > 0.1  # the check is not about a state that stays put
+
+
+# ------------------------------------------------------------ gradient vs FD
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_return_gradient_matches_finite_differences(use_kernel):
+    data, policy, theta, angles = setup("angle+rbf")
+    spec = cartpole_spec(5, angles)
+    m, s = initial_distribution("initial")
+    R = build_return_function(data, policy, spec, use_kernel=use_kernel)
+    th = ca.MX.sym("theta", policy.n_params)
+    J = ca.Function("J", [th], [R(th, m, s)[0]])
+    grad = np.array(ca.Function("g", [th], [ca.gradient(J(th), th)])(theta)).reshape(-1)
+
+    def central(h):
+        E = np.eye(theta.size)
+        return np.array([(float(J(theta + h * e)) - float(J(theta - h * e))) / (2 * h)
+                         for e in E])
+
+    h = 2e-3
+    fd = (4 * central(h / 2) - central(h)) / 3
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)))
+    assert np.max(np.abs(fd)) > 1e-2  # a gradient worth checking
+
+
+# ------------------------------------------------------------------- PSD
+@pytest.fixture(scope="module")
+def psd_step():
+    data, policy, _, angles = setup("angle+rbf")
+    return policy, build_step_function(data, policy, cartpole_spec(1, angles))
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), std=st.floats(0.01, 0.5),
+       target_scale=st.floats(0.1, 3.0))
+def test_predicted_covariances_stay_symmetric_psd(psd_step, seed, std, target_scale):
+    policy, step = psd_step
+    theta = rbf_theta(policy, seed, target_scale=target_scale)
+    m, s = M0, std**2 * np.eye(STATE_DIM)
+    for t in range(8):
+        m, s, r = step_numbers(step, m, s, theta)
+        assert np.all(np.isfinite(m)) and np.all(np.isfinite(s)), t
+        np.testing.assert_array_equal(s, s.T)
+        lam = np.linalg.eigvalsh(s)
+        assert lam.min() >= -1e-10 * max(lam.max(), 1.0), (t, lam)
+        assert 0.0 <= r <= 1.0
+
+
+# ---------------------------------------------------------------- spec and options
+def test_spec_from_plant():
+    plant = models.load("cartpole_symbolic")
+    spec = RolloutSpec.from_plant(plant, horizon=7)
+    assert (spec.state_dim, spec.angle_indices, spec.horizon) == (4, (2,), 7)
+    assert spec.aug_dim == 6 and spec.model_inputs == (0, 1, 3, 4, 5)
+    np.testing.assert_allclose(spec.reward_target, [0, 0, np.pi, 0, 0, -1], atol=1e-15)
+    assert RolloutSpec.from_plant(plant).horizon == plant.episode_steps
+    X = np.random.default_rng(0).normal(size=(3, 4))
+    Z = augmented_inputs(spec, X)
+    np.testing.assert_allclose(Z, np.column_stack([X[:, [0, 1, 3]], np.sin(X[:, 2]),
+                                                   np.cos(X[:, 2])]))
+
+
+def test_dynamics_data_from_model():
+    model = cartpole_model()
+    data = DynamicsData.from_model(model)
+    n, k = model.inputs.shape
+    assert data.beta.shape == (n, STATE_DIM) and data.iK.shape == (STATE_DIM, n, n)
+    assert data.log_hyp.shape == (k + 2, STATE_DIM)
+
+
+def spec_kwargs(**overrides):
+    kw = dict(state_dim=4, angle_indices=(2,), horizon=5, reward_W=np.eye(6),
+              reward_target=np.zeros(6))
+    kw.update(overrides)
+    return kw
+
+
+@pytest.mark.parametrize(("overrides", "field"), [
+    ({"horizon": 0}, "horizon"),
+    ({"horizon": -3}, "horizon"),
+    ({"horizon": 2.5}, "horizon"),
+    ({"state_dim": 0}, "state_dim"),
+    ({"reward_W": np.eye(4)}, "reward_W"),
+    ({"reward_W": np.eye(6)[:, :5]}, "reward_W"),
+    ({"reward_target": np.zeros(4)}, "reward_target"),
+    ({"angle_indices": (4,)}, "angle_indices"),
+    ({"angle_indices": (-1,)}, "angle_indices"),
+])
+def test_bad_spec_is_rejected_naming_the_field(overrides, field):
+    with pytest.raises(ValueError, match=f"RolloutSpec.*{field}"):
+        RolloutSpec(**spec_kwargs(**overrides))
+
+
+def test_numpy_integer_horizon_is_accepted():
+    assert RolloutSpec(**spec_kwargs(horizon=np.int64(3))).horizon == 3
