@@ -46,7 +46,7 @@ class SearchOptions:
     restart_scale : float
         Relative size of the restart perturbation.
     hessian : str
-        ``"limited-memory"`` (default) or ``"exact"``.
+        ``"limited-memory"`` (default) or ``"exact"`` (needs ``use_kernel=False``).
     verbose : bool
         Print IPOPT's iteration log.
     use_kernel : bool
@@ -77,6 +77,11 @@ class SearchOptions:
         if self.hessian not in ("limited-memory", "exact"):
             raise ValueError(f"SearchOptions.hessian must be 'limited-memory' or 'exact', "
                              f"got {self.hessian!r}")
+        if self.hessian == "exact" and self.use_kernel:
+            # the compiled pair kernel has first derivatives only: IPOPT's Hessian of the
+            # Lagrangian cannot be built through it
+            raise ValueError("SearchOptions.hessian='exact' needs use_kernel=False (the "
+                             "compiled pair kernel has no second derivatives)")
 
 
 @dataclass
@@ -230,6 +235,9 @@ class PolicySearch:
         theta0 = np.asarray(theta0, float).reshape(-1)
         if theta0.size != self.policy.n_params:
             raise ValueError(f"theta0 must have {self.policy.n_params} entries")
+        if self.options.restarts > 0 and rng is None:  # before any solve, not after the first
+            raise ValueError(f"SearchOptions.restarts = {self.options.restarts}: restarts need "
+                             f"an rng (numpy.random.Generator)")
         t0 = time.perf_counter()
         p = self._p(m0, s0)
         J0 = self.expected_return(theta0, m0, s0)
@@ -239,8 +247,6 @@ class PolicySearch:
         starts = [theta0]
         for k in range(1 + self.options.restarts):
             if k > 0:
-                if rng is None:
-                    raise ValueError("restarts need an rng")
                 noise = rng.standard_normal(best_x.size)
                 starts.append(best_x + self.options.restart_scale * (np.abs(best_x) + 1) * noise)
             x, J, status, success, it = self._solve_once(starts[-1], p)

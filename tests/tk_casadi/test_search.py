@@ -1,0 +1,177 @@
+"""Tests of :mod:`tk_casadi.search`: the policy-search NLP built once, solved many times.
+
+Set-up (:mod:`tests.tk_casadi.rollout_cases`): the GP fitted on 40 cart-pole transitions,
+an RBF policy with 4 basis functions (29 parameters), horizon 5, reward for moving the
+cart to x = 0.5; the start is PILCO's initialisation (pseudo-targets 0.1 N(0, 1)), whose
+predicted return is ~0.4 out of 5.
+
+Returns reported by the search are compared with the independent NumPy rollout
+(``benchmarks.numpy_rollout``) at ``rtol = 1e-9`` (see ``test_rollout``: both evaluate the
+same closed forms; rounding in the GP covariance is ~1e-10). IPOPT's runs are
+deterministic, so the improvement margins below are properties of this fixed problem,
+with a wide margin (20 iterations reach ~2.1; the test asks for 1.0).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from benchmarks.numpy_rollout import np_expected_return
+from tests.tk_casadi.rollout_cases import (
+    M0,
+    S0,
+    STATE_DIM,
+    cartpole_data,
+    cartpole_spec,
+    rbf_policy,
+    rbf_theta,
+)
+from tk_casadi.search import PolicySearch, SearchOptions, SearchResult, SearchWarning
+
+HORIZON = 5
+MAX_ITER = 20
+
+
+@pytest.fixture(scope="module")
+def problem():
+    policy = rbf_policy(4)
+    return cartpole_data(), policy, cartpole_spec(HORIZON), rbf_theta(policy, 1, target_scale=0.1)
+
+
+@pytest.fixture(scope="module")
+def search(problem):
+    data, policy, spec, _ = problem
+    return PolicySearch(data, policy, spec, SearchOptions(max_iter=MAX_ITER))
+
+
+def solve_quietly(search: PolicySearch, theta0, m0=M0, s0=S0, rng=None) -> SearchResult:
+    """Solve; an iteration-limit SearchWarning is expected with this small budget."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SearchWarning)
+        return search.solve(theta0, m0, s0, rng=rng)
+
+
+@pytest.fixture(scope="module")
+def first_result(search, problem):
+    return solve_quietly(search, problem[3])
+
+
+def reference_return(problem, theta, m0=M0, s0=S0) -> float:
+    data, policy, spec, _ = problem
+    return float(np_expected_return(data, policy, spec, theta, m0, s0)[0])
+
+
+# ------------------------------------------------------------------- improvement
+def test_search_improves_the_predicted_return(first_result, problem):
+    res = first_result
+    theta0 = problem[3]
+    np.testing.assert_allclose(res.initial_return, reference_return(problem, theta0), rtol=1e-9)
+    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
+                               rtol=1e-9)
+    assert res.expected_return > res.initial_return + 1.0
+    assert res.expected_return <= HORIZON  # rewards are in [0, 1]
+    assert res.iterations >= 1 and res.wall_time > 0 and len(res.statuses) == 1
+
+
+def test_result_respects_the_parameter_bounds(first_result, search):
+    lb, ub = search.policy.bounds()
+    assert np.all(first_result.theta >= lb) and np.all(first_result.theta <= ub)
+
+
+def test_expected_return_method_matches_numpy(search, problem, first_result):
+    """The initial distribution is an NLP parameter: another one needs no rebuild."""
+    s0 = 0.2**2 * np.eye(STATE_DIM)
+    m0 = np.array([0.1, 0.0, -0.1, 0.2])
+    np.testing.assert_allclose(search.expected_return(first_result.theta, m0, s0),
+                               reference_return(problem, first_result.theta, m0, s0),
+                               rtol=1e-9)
+
+
+def test_warm_start_from_the_result_does_not_get_worse(search, first_result):
+    again = solve_quietly(search, first_result.theta)
+    np.testing.assert_allclose(again.initial_return, first_result.expected_return, rtol=1e-12)
+    assert again.expected_return >= first_result.expected_return
+
+
+def test_other_initial_distribution_same_nlp(search, problem):
+    """Solving from another initial-state distribution uses the same NLP and improves on
+    the start for that distribution."""
+    m0 = np.array([-0.2, 0.0, 0.0, 0.0])
+    res = solve_quietly(search, problem[3], m0=m0)
+    np.testing.assert_allclose(res.initial_return, reference_return(problem, problem[3], m0),
+                               rtol=1e-9)
+    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta, m0),
+                               rtol=1e-9)
+    assert res.expected_return > res.initial_return
+
+
+# ------------------------------------------------------------------ tiny budgets
+@pytest.mark.parametrize("options", [SearchOptions(max_iter=1),
+                                     SearchOptions(max_wall_time=1e-4)],
+                         ids=["max_iter=1", "max_wall_time=1e-4"])
+def test_tiny_budget_warns_and_keeps_the_best_iterate(problem, options):
+    data, policy, spec, theta0 = problem
+    search = PolicySearch(data, policy, spec, options)
+    with pytest.warns(SearchWarning, match="status"):
+        res = search.solve(theta0, M0, S0)
+    assert not res.success
+    assert res.status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert res.statuses and not any(s == "Solve_Succeeded" for s in res.statuses)
+    assert res.expected_return >= res.initial_return
+    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
+                               rtol=1e-9)
+
+
+# ---------------------------------------------------------------------- restarts
+def test_restarts_need_an_rng(problem):
+    data, policy, spec, theta0 = problem
+    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=3, restarts=1))
+    with pytest.raises(ValueError, match="rng"):
+        search.solve(theta0, M0, S0)
+
+
+def test_restarts_keep_the_best_solve(problem):
+    """The first solve is deterministic, so with restarts the result can only be better
+    than the same first solve alone."""
+    data, policy, spec, theta0 = problem
+    single = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(max_iter=5)), theta0)
+    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=5, restarts=2))
+    res = solve_quietly(search, theta0, rng=np.random.default_rng(0))
+    assert len(res.statuses) == 3
+    assert res.expected_return >= single.expected_return
+    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
+                               rtol=1e-9)
+
+
+# ---------------------------------------------------------------- bad arguments
+@pytest.mark.parametrize(("kwargs", "field"), [
+    ({"max_iter": 0}, "max_iter"),
+    ({"max_iter": -5}, "max_iter"),
+    ({"max_wall_time": -1.0}, "max_wall_time"),
+    ({"max_wall_time": 0.0}, "max_wall_time"),
+    ({"max_wall_time": float("nan")}, "max_wall_time"),
+    ({"tol": 0.0}, "tol"),
+    ({"restarts": -1}, "restarts"),
+    ({"restart_scale": 0.0}, "restart_scale"),
+    ({"hessian": "bfgs"}, "hessian"),
+    ({"hessian": "exact"}, "hessian"),  # the compiled kernel has no second derivatives
+])
+def test_bad_option_is_rejected_naming_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=f"SearchOptions.{field}"):
+        SearchOptions(**kwargs)
+
+
+def test_exact_hessian_without_the_kernel_is_accepted():
+    assert SearchOptions(hessian="exact", use_kernel=False).hessian == "exact"
+
+
+@pytest.mark.parametrize("what", ["theta0", "m0", "s0"])
+def test_bad_solve_arguments_are_rejected(search, problem, what):
+    theta0 = problem[3]
+    args = {"theta0": theta0, "m0": M0, "s0": S0}
+    args[what] = {"theta0": theta0[:-1], "m0": M0[:-1], "s0": S0[:-1]}[what]
+    with pytest.raises(ValueError, match="theta0|initial distribution"):
+        search.solve(args["theta0"], args["m0"], args["s0"])
