@@ -64,7 +64,7 @@ def run_seed(seed: int, episodes: int, basis: int, max_iter: int, max_time: floa
         "learned_per_episode": flags,
         "first_learned_episode": first,
         "interaction_seconds_to_learn": None if first is None
-        else (first + 1) * plant.dt * log.records[0].actions.shape[0],
+        else round((first + 1) * plant.dt * log.records[0].actions.shape[0], 3),
         "search_seconds": [r.search_seconds for r in log.records],
         "search_status": [r.search_status for r in log.records],
         "wall_seconds": time.perf_counter() - t0,
@@ -121,10 +121,12 @@ def main(argv: list[str] | None = None) -> int:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
 
         fig, ax = plt.subplots(figsize=(5.5, 3.5))
         for r in results:
             ax.plot(r["rewards"], "o-", label=f"seed {r['seed']}")
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         ax.set_xlabel("episode (0 = random actions)")
         ax.set_ylabel("episode reward (max 40)")
         ax.set_title("PILCO cart-pole swing-up from scratch")
