@@ -8,8 +8,8 @@ measured data would; it also keeps ``K + sigma^2 I`` well conditioned (kappa ~ 1
 two double-precision evaluations of the same formulas agree to ~1e-10.
 
 The reward target is the pole hanging down with the cart at ``x = 0.5``: from the initial
-state ``N(0, 0.1^2 I)`` the expected reward is informative (about 0.1-0.4 per step) and a
-short horizon can improve it, which the search tests need.
+state ``N(0, 0.1^2 I)`` the expected reward is informative (about 0.05-0.2 per step) and
+a short horizon can improve it, which the search tests need.
 
 Also here: a vectorised NumPy evaluation of the policies' deterministic actions, written
 from the formulas (not from the library's graphs), and the Monte-Carlo assertion.

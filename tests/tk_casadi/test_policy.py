@@ -10,9 +10,10 @@
   covariance and ``C = inv(s) cov[x, u]``. Exact cases: the linear policy (its unsquashed
   action is Gaussian, so gSat's closed form is exact) and the RBF network's unsquashed
   moments (PILCO gp2 is exact for a Gaussian input). The squashed RBF moments are an
-  approximation (gSat treats the non-Gaussian ``a(x)`` as Gaussian; the error is O(s^2)
-  against an MC error O(s^0.5)): checked at an input std of 0.05, where it is below the MC
-  error (at std 0.2 the same case is off by ~12 standard errors).
+  approximation (gSat treats the non-Gaussian ``a(x)`` as Gaussian; that error shrinks
+  faster with the input variance than the MC error does): checked at an input std of 0.02,
+  where it is below the MC error (the same check is off by 11 standard errors at std 0.05
+  and by 42 at std 0.2).
 * At zero input variance ``moments`` gives the deterministic action, gp2's jitter as the
   only variance, and ``C`` equal to the action's Jacobian (Stein's lemma at s = 0).
 """

@@ -7,18 +7,20 @@ Tolerances and why:
 
 * CasADi vs the independent NumPy rollout (``benchmarks.numpy_rollout``), with and without
   the compiled pair kernel, and kernel vs pure MX: ``rtol = 1e-9``. For the covariances the
-  absolute floor is 1e-9 times the largest entry: the GP covariance is a difference of
-  terms of size ``alpha^2 + |beta|_1^2`` (~1e4 here), so two evaluations that sum in a
-  different order (or with the kernel's ``-ffast-math``) differ by ~1e-10 absolute in the
-  small entries; a formula error shows up at O(1).
+  absolute floor is 1e-9 times the largest entry: the GP covariance is a small difference
+  of large sums (``beta^T Q beta`` and ``alpha^2 - tr(iK Q)``, with ``|beta|`` up to ~90 and
+  ``kappa(K) ~ 1e3`` here), so two evaluations that sum in a different order (or with the
+  kernel's ``-ffast-math``) differ by up to ~5e-10 absolute (measured) in entries of size
+  1e-3..7; a formula error shows up at O(1).
 * Monte-Carlo (1e5 samples): within 5 standard errors
   estimated from the samples. One step is exact moment matching only when the GP input
   ``[z, u]`` is Gaussian: no angles and a constant action. With the angle's (sin, cos) and
   a state-dependent policy the GP sees a non-Gaussian input that moment matching treats as
-  Gaussian; that error is O(s^2) against an MC error of O(s^0.5), so the full case is run at
-  a state std of 0.02 (at std 0.1 its covariance is off by ~30 standard errors, at 0.05 by
-  ~8). Over a horizon the same holds step after step, so the multi-step check uses a gentle
-  policy, std 0.02, 5 steps and a near-noise-free GP (at std 0.05 step 4 is off by ~8).
+  Gaussian; that error shrinks faster with the input variance than the MC error does, so
+  the full case is run at a state std of 0.02 (the same check at std 0.1 is off by 13
+  standard errors, at 0.07 by 5.6). Over a horizon the same holds step after step, so the
+  multi-step check uses a gentle policy, std 0.02, 5 steps and a near-noise-free GP (at std
+  0.05 step 4 is off by 5.3).
 * Gradient vs central differences: the return carries ~1e-10 of rounding noise (above), so
   Richardson-extrapolated central differences with ``h = 2e-3`` (truncation O(h^4), noise
   ~1e-7); tolerance ``1e-6`` of the largest component, plus ``rtol = 1e-5``.
