@@ -215,20 +215,23 @@ def test_ipopt_failure_is_reported_not_raised(fitted):
     assert np.all(np.isfinite(model.predict(X[:3])[0]))
 
 
-def test_worse_ipopt_point_falls_back_to_the_initial_point(fitted):
-    X, Y, model = fitted
-    # one IPOPT iteration from the optimum does not improve on it
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_worse_ipopt_point_falls_back_to_the_initial_point(seed):
+    """Start at an optimum that lies on the SNR constraint (noise-free data): an
+    interior-point iterate is strictly inside the constraint, so one IPOPT iteration
+    from there is worse, and the initial point must be kept."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-2, 2, (40, 2))
+    Y = np.c_[np.sin(X[:, 0]) * np.cos(X[:, 1]), X[:, 0] ** 2 / 4]
+    model = fit_gp(X, Y, GPFitOptions(snr_max=50))
+    np.testing.assert_allclose(model.signal_to_noise, 50, rtol=1e-6)  # constraint active
     with pytest.warns(FitWarning) as record:
-        warm = fit_gp(X, Y, GPFitOptions(max_iter=1), init_log_hyp=model.log_hyp)
+        warm = fit_gp(X, Y, GPFitOptions(max_iter=1, snr_max=50), init_log_hyp=model.log_hyp)
     assert any("kept the initial hyper-parameters" in str(w.message) for w in record)
     rep = warm.fit_report
-    assert any(rep.kept_initial)
-    for a, kept in enumerate(rep.kept_initial):
-        if kept:
-            np.testing.assert_array_equal(warm.log_hyp[:, a], model.log_hyp[:, a])
-            assert rep.objective[a] == rep.objective_init[a]
-        else:
-            assert rep.objective[a] < rep.objective_init[a]
+    assert all(rep.kept_initial)
+    np.testing.assert_array_equal(warm.log_hyp, model.log_hyp)
+    np.testing.assert_array_equal(rep.objective, rep.objective_init)
 
 
 # ------------------------------------------------------------------------- bad input
