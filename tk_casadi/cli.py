@@ -48,7 +48,7 @@ def _cmd_plants(args) -> int:
 def _cmd_demo(args) -> int:
     import models
     from tk_casadi.gp import GPFitOptions, fit_gp
-    from tk_casadi.learner import run_episode, transitions
+    from tk_casadi.learner import initial_input_distribution, run_episode, transitions
     from tk_casadi.rollout import RolloutSpec, augmented_inputs
 
     rng = np.random.default_rng(args.seed)
@@ -82,16 +82,10 @@ def _cmd_demo(args) -> int:
     x0 = plant.initial_mean
     s0 = plant.initial_cov
     u = np.array([0.5])
-    from tk_casadi.moments import trig_moments
-
-    Mt, Vt, Ct = trig_moments(x0, s0, spec.angle_indices)
-    ma = np.concatenate([x0, Mt])
-    sc = s0 @ Ct
-    sa = np.block([[s0, sc], [sc.T, Vt]])
-    mi = list(spec.model_inputs)
-    mz = np.concatenate([ma[mi], u])
+    mz0, sz0 = initial_input_distribution(spec, x0, s0)
+    mz = np.concatenate([mz0, u])
     sz = np.zeros((len(mz), len(mz)))
-    sz[:-1, :-1] = sa[np.ix_(mi, mi)]
+    sz[:-1, :-1] = sz0
     M, S, V = model.moments(mz, sz)
     xs = rng.multivariate_normal(x0, s0, size=20000)
     zs = np.hstack([augmented_inputs(spec, xs), np.tile(u, (len(xs), 1))])

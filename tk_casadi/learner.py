@@ -20,9 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tk_casadi.gp import GPFitOptions, GPModel, fit_gp
-from tk_casadi.moments import trig_moments
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs
+from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions, SearchWarning
 
 __all__ = [
@@ -208,15 +207,7 @@ def run_episode(plant, rng: np.random.Generator, steps: int,
 
 def initial_input_distribution(spec: RolloutSpec, m0: np.ndarray, s0: np.ndarray):
     """Mean and covariance of the policy input ``z[model_inputs]`` at ``x0 ~ N(m0, s0)``."""
-    m0 = np.asarray(m0, float)
-    s0 = np.asarray(s0, float)
-    if spec.angle_indices:
-        Mt, Vt, Ct = trig_moments(m0, s0, spec.angle_indices)
-        sc = s0 @ Ct
-        ma = np.concatenate([m0, Mt])
-        sa = np.block([[s0, sc], [sc.T, Vt]])
-    else:
-        ma, sa = m0, s0
+    ma, sa = augmented_moments(spec, m0, s0)
     mi = list(spec.model_inputs)
     return ma[mi], sa[np.ix_(mi, mi)]
 

@@ -23,8 +23,8 @@ from tk_casadi import fastkernel
 from tk_casadi.moments import _saturating_cost_graph, _trig_graph, gp_moments_graph, pair_weights
 from tk_casadi.policy import Policy
 
-__all__ = ["DynamicsData", "RolloutSpec", "build_return_function", "build_step_function",
-           "augmented_inputs"]
+__all__ = ["DynamicsData", "RolloutSpec", "augmented_inputs", "augmented_moments",
+           "build_return_function", "build_step_function"]
 
 
 @dataclass(frozen=True)
@@ -127,16 +127,9 @@ def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, the
                 use_kernel: bool = True):
     D, D1 = spec.state_dim, spec.aug_dim
     F = policy.action_dim
-    A = len(spec.angle_indices)
     mi = list(spec.model_inputs)
     # 1. trig augmentation
-    if A:
-        Mt, Vt, Ct = _trig_graph(m, s, list(spec.angle_indices))
-        sc = ca.mtimes(s, Ct)
-        ma = ca.vertcat(m, Mt)
-        sa = ca.vertcat(ca.horzcat(s, sc), ca.horzcat(sc.T, Vt))
-    else:
-        ma, sa = m, s
+    ma, sa = _augment_graph(spec, m, s)
     # 2. policy on z[mi]
     mp, sp = ma[mi], sa[mi, mi]
     Mu, Su, Cu = policy.moments(theta, mp, sp)
@@ -159,14 +152,30 @@ def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, the
     return m_next, s_next, Mu, Su
 
 
+def _augment_graph(spec: RolloutSpec, m, s):
+    """Joint moments of ``z = [x, sin x_i, cos x_i, ...]`` for ``x ~ N(m, s)`` (CasADi)."""
+    if not spec.angle_indices:
+        return m, s
+    Mt, Vt, Ct = _trig_graph(m, s, list(spec.angle_indices))
+    sc = ca.mtimes(s, Ct)
+    return ca.vertcat(m, Mt), ca.vertcat(ca.horzcat(s, sc), ca.horzcat(sc.T, Vt))
+
+
+def augmented_moments(spec: RolloutSpec, m, s):
+    """Mean (D1,) and covariance (D1, D1) of the trig-augmented state at ``x ~ N(m, s)``.
+
+    Numbers in, NumPy out; CasADi symbols in, expressions out.
+    """
+    if isinstance(m, (ca.SX, ca.MX)) or isinstance(s, (ca.SX, ca.MX)):
+        return _augment_graph(spec, m, s)
+    D = spec.state_dim
+    ma, sa = _augment_graph(spec, ca.DM(np.reshape(np.asarray(m, float), (D, 1))),
+                            ca.DM(np.asarray(s, float)))
+    return np.array(ma).reshape(-1), np.array(sa)
+
+
 def _expected_reward_graph(spec: RolloutSpec, m, s):
-    if spec.angle_indices:
-        Mt, Vt, Ct = _trig_graph(m, s, list(spec.angle_indices))
-        sc = ca.mtimes(s, Ct)
-        ma = ca.vertcat(m, Mt)
-        sa = ca.vertcat(ca.horzcat(s, sc), ca.horzcat(sc.T, Vt))
-    else:
-        ma, sa = m, s
+    ma, sa = _augment_graph(spec, m, s)
     L, _ = _saturating_cost_graph(ma, sa, ca.DM(spec.reward_target), ca.DM(spec.reward_W))
     return 1 - L
 
