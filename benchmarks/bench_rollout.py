@@ -715,16 +715,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                              False, False))
             variants.append(("params jit", lambda pb=pb: build_params(pb, jit=True),
                              more and n == 300, False))
-        elif not args.quick:
-            for name in ("jit const", "params jit"):
-                rows.append(Row(n, name, skipped="skipped: C build > 100 s at this n "
-                                "(use --full)"))
+        skipped = [] if args.quick or n <= 300 or args.full else [
+            Row(n, name, skipped="skipped: C build > 100 s at this n (use --full)")
+            for name in ("jit const", "params jit")]
         for name, builder, do_opt, is_default in variants:
             t = time.perf_counter()
             row = run_variant(pb, name, builder, repeat, do_opt, is_default)
             rows.append(row)
             print(f"  {name:12s} {time.perf_counter() - t:6.1f} s  {progress(row, pb)}"
                   + (row.skipped or "; ".join(row.notes)), flush=True)
+        rows.extend(skipped)
         if n == 100:
             t = time.perf_counter()
             row = run_sx_guarded(pb, repeat) if not args.quick else Row(
