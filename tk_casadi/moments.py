@@ -177,7 +177,9 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
             w = k_list[b] + ca.sum2(ca.mtimes(ib, Qm) * ib)
             if pair_kernel is not None:
                 # log Q = u 1^T + 1 w^T + 2 ia Qm ib^T, reduced against W_ab in one pass
-                sab = tR * pair_kernel(2 * aQ, ib, u, w, ca.DM(weights[a, b]))
+                Wab = weights[a, b]
+                Wab = Wab if isinstance(Wab, _Sym) else ca.DM(Wab)
+                sab = tR * pair_kernel(2 * aQ, ib, u, w, Wab)
             else:
                 # log Q as one product with inner size D + 2
                 logQ = ca.mtimes(ca.horzcat(2 * aQ, u, ones), ca.horzcat(ib, ones, w).T)

@@ -546,3 +546,38 @@ def test_other_bad_input_raises_data_error(call):
 def test_mixing_sx_and_mx_raises_type_error(call):
     with pytest.raises(TypeError):
         call(ca.SX.sym("m", 2), ca.MX.sym("s", 2, 2))
+
+
+def test_pair_kernel_path_matches_plain_graph_with_numeric_and_symbolic_weights():
+    """gp_moments_graph through a pair kernel (here the pure-MX reduction of
+    tk_casadi.fastkernel) equals the plain graph, with weights given as numbers or as
+    MX symbols bound later."""
+    import casadi as ca
+
+    from tk_casadi.fastkernel import pair_kernel_mx
+    from tk_casadi.kernel import posterior
+    from tk_casadi.moments import gp_moments_graph, pair_weights
+
+    rng = np.random.default_rng(11)
+    n, D, E = 15, 3, 2
+    X = rng.normal(size=(n, D))
+    Y = np.sin(X @ rng.normal(size=(D, E)))
+    H = np.vstack([np.zeros((D, E)), np.zeros((1, E)), -2 * np.ones((1, E))])
+    post = posterior(X, Y, H)
+    m = ca.MX.sym("m", D)
+    s = ca.MX.sym("s", D, D)
+    args = [ca.DM(X), ca.DM(post.beta), [ca.DM(post.iK[a]) for a in range(E)], ca.DM(H), m, s]
+    plain = ca.Function("plain", [m, s], list(gp_moments_graph(*args, True)))
+    W = pair_weights(post.beta, post.iK, True)
+    numeric = ca.Function("num", [m, s], list(gp_moments_graph(
+        *args, True, pair_kernel=pair_kernel_mx, weights=W)))
+    Wsym = {k: ca.MX.sym(f"W{k}", n, n) for k in W}
+    symbolic = ca.Function("sym", [m, s, *Wsym.values()], list(gp_moments_graph(
+        *args, True, pair_kernel=pair_kernel_mx, weights=Wsym)))
+    mv = rng.normal(size=D) * 0.3
+    A = rng.normal(size=(D, D))
+    sv = 0.1 * A @ A.T
+    ref = [np.array(o) for o in plain(mv, sv)]
+    for got in (numeric(mv, sv), symbolic(mv, sv, *[W[k] for k in Wsym])):
+        for r, g in zip(ref, got, strict=True):
+            np.testing.assert_allclose(np.array(g), r, rtol=1e-10, atol=1e-12)
