@@ -8,8 +8,9 @@ One control step (PILCO's ``propagate``), for a state ``x ~ N(m, s)`` of dimensi
 4. ``m' = m + M_Δ``, ``s' = s + S_Δ + C + C^T`` with ``C = cov[x, Δ]``.
 
 The expected reward of eq. (10) is taken at every predicted state (``t = 1..H``) from the
-trig-augmented distribution. One step is one ``casadi.Function``; the horizon calls it
-``H`` times inside one MX graph, so the graph holds ``H`` call nodes, not ``H`` copies.
+trig-augmented distribution. One step is one ``casadi.Function``; the horizon expands it
+``H`` times into one MX graph (see :func:`build_return_function` for why this beats ``H``
+call nodes or ``mapaccum`` here).
 """
 
 from __future__ import annotations
@@ -201,10 +202,16 @@ def build_step_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
 
 def build_return_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
                           step: ca.Function | None = None,
-                          use_kernel: bool = True) -> ca.Function:
+                          use_kernel: bool = True, inline: bool = True) -> ca.Function:
     """Expected return ``(theta, m0, s0) -> J = sum_{t=1..H} E[r(x_t)]`` as an MX Function.
 
     Also returns the predicted means (D, H) and variances (D, H) of the trajectory.
+
+    With ``inline`` (default) the step graph is expanded ``H`` times into one MX graph
+    (about 0.9k instructions per step, built in a fraction of a second). Reverse mode then
+    reuses the one forward sweep; with ``inline=False`` the horizon holds ``H`` call nodes
+    of the step Function, whose adjoints each re-run the step's forward sweep. Measured at
+    n = 300, H = 40: return + gradient 0.24 s inlined against 0.40 s with call nodes.
     """
     if step is None:
         step = build_step_function(data, policy, spec, use_kernel)
@@ -216,7 +223,7 @@ def build_return_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
     J = 0
     means, variances = [], []
     for _ in range(spec.horizon):
-        m, s, r = step(m, s, theta)
+        m, s, r = step.call([m, s, theta], inline, False)
         J = J + r
         means.append(m)
         variances.append(ca.diag(s))
