@@ -170,7 +170,8 @@ class PolicySearch:
                                                      use_kernel=self.options.use_kernel)
         theta = ca.MX.sym("theta", policy.n_params)
         p = ca.MX.sym("p", D + D * D)  # initial mean and covariance
-        J = self.return_function(theta, p[:D], ca.reshape(p[D:], D, D))[0]
+        # inlined, so that IPOPT's gradient evaluation reuses the forward sweep of f
+        J = self.return_function.call([theta, p[:D], ca.reshape(p[D:], D, D)], True, False)[0]
         self._objective = ca.Function("objective", [theta, p], [J])
         self._recorder = _BestIterate(policy.n_params, 0, D + D * D)
         o = self.options
