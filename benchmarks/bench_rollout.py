@@ -34,14 +34,15 @@ fixed 1e-8 would fail on rounding alone, for NumPy against NumPy.
 
 Variants (rows):
 
-* ``default``: :func:`tk_casadi.rollout.build_return_function`, the per-step MX Function
-  called H times in one MX graph, compiled pair kernel, data as constants;
+* ``default``: :func:`tk_casadi.rollout.build_return_function`, the per-step MX graph
+  inlined H times into one MX graph, compiled pair kernel, data as constants;
 * ``pure MX``: the same with ``use_kernel=False``;
 * ``mapaccum``: the library's step Function rolled by ``Function.mapaccum`` instead of
   the Python loop of calls;
 * ``SX expand``: the step as an SX Function (n = 100 only; in a forked child with a memory
   and time limit, reported as "skipped: ..." when it hits them);
-* ``jit const``: the default graph (kernel linked in) compiled by CasADi's ``jit``
+* ``jit const``: the default graph, but with H call nodes of the step (``inline=False``:
+  the inlined graph is H times larger C code), kernel linked in, compiled by CasADi's ``jit``
   (compiler ``shell``, ``-O3 -march=native``); the n x n data are C constants, so the
   build grows with n^2 (n <= 300 in the default run);
 * ``params``: the data (inputs, beta, iK, log_hyp, kernel weights) as Function inputs /
@@ -303,7 +304,9 @@ def _fwd_fg(name: str, J, theta, extra_syms=(), opts: dict | None = None):
 
 def build_library(pb: Problem, use_kernel: bool, jit: bool = False) -> Built:
     t = time.perf_counter()
-    R = build_return_function(pb.data, pb.policy, pb.spec, use_kernel=use_kernel)
+    # the inlined graph is H times more C code for jit, so jit compiles the call-node form
+    R = build_return_function(pb.data, pb.policy, pb.spec, use_kernel=use_kernel,
+                              inline=not jit)
     theta = ca.MX.sym("theta", pb.policy.n_params)
     J = R(theta, pb.m0, pb.s0)[0]
     if jit:
