@@ -185,7 +185,12 @@ class PolicySearch:
             # second-order corrections halve the line-search objective calls
             "ipopt.limited_memory_max_history": 20,
             "ipopt.max_soc": 0,
-            "ipopt.mu_strategy": "adaptive",
+            # The only bounds are wide ones on log length-scales, far from the optimum. A
+            # large barrier parameter (the adaptive strategy raised it to ~50 against
+            # returns of ~6) let the log-barrier outweigh the return, and IPOPT threw a
+            # good warm start away. A small monotone mu keeps the barrier negligible.
+            "ipopt.mu_strategy": "monotone",
+            "ipopt.mu_init": 1e-4,
             "ipopt.print_level": 5 if o.verbose else 0,
             "ipopt.sb": "yes",
             "print_time": bool(o.verbose),
