@@ -40,7 +40,9 @@ class SearchOptions:
     max_wall_time : float
         Wall-clock budget in seconds per solve (IPOPT's ``max_wall_time``).
     tol : float
-        IPOPT's convergence tolerance.
+        IPOPT's convergence tolerance. Small by default so that a search spends its
+        iteration budget, as PILCO's fixed number of line searches does: with 1e-5 the
+        cart-pole searches stopped after 5-9 s on "acceptable" points.
     restarts : int
         Extra solves from the best point perturbed by ``restart_scale``; the best is kept.
     restart_scale : float
@@ -55,7 +57,7 @@ class SearchOptions:
 
     max_iter: int = 60
     max_wall_time: float = 60.0
-    tol: float = 1e-5
+    tol: float = 1e-8
     restarts: int = 0
     restart_scale: float = 0.1
     hessian: str = "limited-memory"
