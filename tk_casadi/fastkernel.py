@@ -38,8 +38,13 @@ import casadi as ca
 
 __all__ = ["KernelUnavailableWarning", "cache_dir", "pair_kernel", "pair_kernel_mx"]
 
+#: Compile flags. ``-ffast-math`` lets gcc call glibc's vectorised ``exp``; it is used for
+#: compiling only. Linking a shared library with it pulls in ``crtfastmath.o`` (gcc < 13),
+#: which switches on flush-to-zero for the *whole process* when the library loads, so the
+#: link step below never sees it (tested: subnormals survive loading the kernel).
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp-simd",
-         "-fPIC", "-shared")
+         "-fPIC")
+SAFE_FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fPIC")  # fallback: scalar exp
 
 
 class KernelUnavailableWarning(RuntimeWarning):
@@ -284,7 +289,8 @@ def _build(n: int, k: int) -> str | None:
         return None
     name = f"tk_pairkernel_{n}_{k}"
     src = _SOURCE.replace("@N@", str(n)).replace("@K@", str(k)).replace("@NAME@", name)
-    key = hashlib.sha256((src + " ".join(FLAGS) + _cpu_tag() + cc).encode()).hexdigest()[:16]
+    recipe = " ".join(FLAGS) + "|" + " ".join(SAFE_FLAGS) + "|separate-link"
+    key = hashlib.sha256((src + recipe + _cpu_tag() + cc).encode()).hexdigest()[:16]
     out_dir = cache_dir()
     lib = out_dir / f"{name}_{key}.so"
     if lib.exists():
@@ -292,18 +298,23 @@ def _build(n: int, k: int) -> str | None:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
         c_file = Path(tmp) / f"{name}.c"
+        o_file = Path(tmp) / f"{name}.o"
         c_file.write_text(src)
         tmp_lib = Path(tmp) / lib.name
-        cmd = [cc, *FLAGS, str(c_file), "-o", str(tmp_lib), "-lm", "-lmvec"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:  # e.g. no libmvec: retry without it (scalar exp)
-            cmd = [cc, *[f for f in FLAGS if f != "-ffast-math"], str(c_file), "-o",
-                   str(tmp_lib), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                warnings.warn(f"could not compile the moment-matching kernel: {proc.stderr[:500]}",
-                              KernelUnavailableWarning, stacklevel=3)
-                return None
+        link = [cc, "-shared", str(o_file), "-o", str(tmp_lib)]
+        err = ""
+        for flags, libs in ((FLAGS, ["-lmvec", "-lm"]), (SAFE_FLAGS, ["-lm"])):
+            proc = subprocess.run([cc, *flags, "-c", str(c_file), "-o", str(o_file)],
+                                  capture_output=True, text=True)
+            if proc.returncode == 0:
+                proc = subprocess.run(link + libs, capture_output=True, text=True)
+            if proc.returncode == 0:
+                break
+            err = proc.stderr  # e.g. no libmvec: retry with scalar exp
+        else:
+            warnings.warn(f"could not compile the moment-matching kernel: {err[:500]}",
+                          KernelUnavailableWarning, stacklevel=3)
+            return None
         os.replace(tmp_lib, lib)  # atomic: concurrent builders never see half a file
     return str(lib)
 

@@ -1,0 +1,63 @@
+"""The compiled pair kernel: same numbers and derivatives as pure MX, no side effects."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from tk_casadi.fastkernel import pair_kernel, pair_kernel_mx
+
+KERNEL = pair_kernel(37, 3)
+pytestmark = pytest.mark.skipif(KERNEL is None, reason="no C compiler: pure-MX fallback")
+
+
+@pytest.fixture(scope="module")
+def case():
+    rng = np.random.default_rng(4)
+    n, k = 37, 3  # n not a multiple of the 8-column block: exercises the remainder path
+    vals = [rng.normal(size=(n, k)) * 0.4, rng.normal(size=(n, k)) * 0.4,
+            rng.normal(size=n) * 0.3, rng.normal(size=n) * 0.3, rng.normal(size=(n, n))]
+    syms = [ca.MX.sym(nm, *np.shape(v)) if np.ndim(v) == 2 else ca.MX.sym(nm, len(v))
+            for nm, v in zip("ABuwW", vals, strict=True)]
+    return syms, vals
+
+
+def test_value_matches_numpy_and_pure_mx(case):
+    syms, vals = case
+    A, B, u, w, W = vals
+    ref = np.sum(W * np.exp(u[:, None] + w[None, :] + A @ B.T))
+    f = ca.Function("f", syms, [KERNEL(*syms), pair_kernel_mx(*syms)])
+    fast, mx = (float(x) for x in f(*vals))
+    assert fast == pytest.approx(ref, rel=1e-12)
+    assert mx == pytest.approx(ref, rel=1e-12)
+
+
+def test_reverse_and_forward_derivatives_match_pure_mx(case):
+    syms, vals = case
+    fast, mx = KERNEL(*syms), pair_kernel_mx(*syms)
+    grads = ca.Function("g", syms, [ca.vertcat(*[ca.vec(ca.gradient(e, s)) for s in syms])
+                                    for e in (fast, mx)])
+    g_fast, g_mx = (np.array(x) for x in grads(*vals))
+    np.testing.assert_allclose(g_fast, g_mx, rtol=1e-11, atol=1e-12 * np.abs(g_mx).max())
+    x = ca.vertcat(*[ca.vec(s) for s in syms])
+    seed = np.random.default_rng(0).normal(size=x.shape[0])
+    jv = ca.Function("jv", syms, [ca.jtimes(e, x, ca.DM(seed)) for e in (fast, mx)])
+    a, b = (float(v) for v in jv(*vals))
+    assert a == pytest.approx(b, rel=1e-11)
+
+
+def test_loading_the_kernel_keeps_subnormal_floats():
+    """-ffast-math at link time would switch on flush-to-zero for the whole process."""
+    code = ("import numpy as np\n"
+            "from tk_casadi.fastkernel import pair_kernel\n"
+            "assert pair_kernel(11, 2) is not None\n"
+            "tiny = np.float64(2.2250738585072014e-308)\n"
+            "print(bool(tiny / 4 != 0))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "True"
