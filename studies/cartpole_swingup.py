@@ -41,11 +41,12 @@ def learned(plant, states: np.ndarray) -> bool:
 
 
 def run_seed(seed: int, episodes: int, basis: int, max_iter: int, max_time: float,
-             horizon: int | None, episode_steps: int | None) -> dict:
+             horizon: int | None, episode_steps: int | None, restarts: int = 0) -> dict:
     plant = models.load("cartpole")
     opts = LearnerOptions(episodes=episodes, n_basis=basis, horizon=horizon,
                           episode_steps=episode_steps,
-                          search=SearchOptions(max_iter=max_iter, max_wall_time=max_time))
+                          search=SearchOptions(max_iter=max_iter, max_wall_time=max_time,
+                                               restarts=restarts))
 
     def show(rec) -> None:
         dist = max(plant.distance(x) for x in rec.states[-HOLD_STEPS:])
@@ -85,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--basis", type=int, default=50)
     ap.add_argument("--max-iter", type=int, default=100)
     ap.add_argument("--max-time", type=float, default=120.0)
+    ap.add_argument("--restarts", type=int, default=0,
+                    help="extra IPOPT solves per episode from a perturbed best policy")
     ap.add_argument("--out", default="results/cartpole_swingup")
     ap.add_argument("--quick", action="store_true", help="CI size (no success claim)")
     args = ap.parse_args(argv)
@@ -103,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             results.append(json.loads(path.read_text()))
             continue
         res = run_seed(seed, args.episodes, args.basis, args.max_iter, args.max_time,
-                       horizon, steps)
+                       horizon, steps, args.restarts)
         _write_atomic(path, res)
         results.append(res)
     print("\n| seed | rewards per episode | learned at episode | interaction to learn |")
