@@ -22,12 +22,19 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+
+if __package__ in (None, ""):
+    # Run as ``python benchmarks/bench_gp.py``: put the repository root on the path so the
+    # shared NumPy reference in benchmarks/numpy_rollout.py imports (as bench_rollout does).
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
+from benchmarks.numpy_rollout import np_gp as np_moments  # noqa: E402
 from tk_casadi.gp import (  # noqa: E402
     GPFitOptions,
     GPModel,
@@ -85,41 +92,6 @@ def np_predict(X, beta, iK, H, x):
         mean[:, a] = Ks @ beta[:, a]
         var[:, a] = np.exp(2 * H[D, a]) - np.sum((Ks @ iK[a]) * Ks, 1)
     return mean, var
-
-
-def np_moments(X, beta, iK, H, m, s):
-    """Exact moment matching (PILCO gp0) in NumPy: M (E,), S (E, E), V (D, E)."""
-    n, D = X.shape
-    E = beta.shape[1]
-    nu = X - m
-    M, V, logk = np.empty(E), np.empty((D, E)), np.empty((n, E))
-    il2 = np.exp(-2 * H[:D])
-    for a in range(E):
-        il = np.exp(-H[:D, a])
-        B = il[:, None] * s * il[None, :] + np.eye(D)
-        z = nu * il
-        t = np.linalg.solve(B, z.T).T
-        lb = np.exp(-0.5 * np.sum(z * t, 1)) * beta[:, a]
-        c = np.exp(2 * H[D, a]) / np.sqrt(np.linalg.det(B))
-        M[a] = c * lb.sum()
-        V[:, a] = c * il * (t.T @ lb)
-        logk[:, a] = 2 * H[D, a] - 0.5 * np.sum(z * z, 1)
-    S = np.empty((E, E))
-    for a in range(E):
-        za = nu * il2[:, a]
-        for b in range(a + 1):
-            zb = nu * il2[:, b]
-            R = s * (il2[:, a] + il2[:, b])[None, :] + np.eye(D)
-            T = np.linalg.solve(R, s) / 2
-            za_T = za @ T
-            logQ = (logk[:, a] + np.sum(za_T * za, 1))[:, None] + (
-                logk[:, b] + np.sum((zb @ T) * zb, 1))[None, :] + 2 * za_T @ zb.T
-            Q = np.exp(logQ) / np.sqrt(np.linalg.det(R))
-            S[a, b] = beta[:, a] @ Q @ beta[:, b]
-            if a == b:
-                S[a, a] += np.exp(2 * H[D, a]) - np.sum(iK[a] * Q)
-            S[b, a] = S[a, b]
-    return M, S - np.outer(M, M), V
 
 
 def mx_ad_lml(X, y):
