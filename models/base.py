@@ -21,12 +21,15 @@ Conventions (used everywhere in the project)
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
+from numbers import Integral
 
 import casadi as ca
 import numpy as np
 
 __all__ = [
+    "check_params",
     "Plant",
     "PlantInputError",
     "SaturatingReward",
@@ -34,6 +37,31 @@ __all__ = [
     "augment_angles",
     "rk4_step",
 ]
+
+
+def check_params(params, positive=(), nonnegative=(), finite=(), counts=()) -> None:
+    """Validate fields of a parameter dataclass, naming the field in the error.
+
+    ``positive``: finite and > 0; ``nonnegative``: finite and >= 0; ``finite``: any finite
+    number; ``counts``: an int >= 1 (not a bool). Raises ``ValueError``.
+    """
+    cls = type(params).__name__
+    for name in positive:
+        value = getattr(params, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{cls}.{name} must be positive and finite, got {value!r}")
+    for name in nonnegative:
+        value = getattr(params, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{cls}.{name} must be >= 0, got {value!r}")
+    for name in finite:
+        value = getattr(params, name)
+        if not math.isfinite(value):
+            raise ValueError(f"{cls}.{name} must be finite, got {value!r}")
+    for name in counts:
+        value = getattr(params, name)
+        if isinstance(value, bool) or not (isinstance(value, Integral) and value >= 1):
+            raise ValueError(f"{cls}.{name} must be an int >= 1, got {value!r}")
 
 
 class PlantInputError(ValueError):

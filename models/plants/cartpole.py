@@ -39,16 +39,14 @@ Conventions
 
 from __future__ import annotations
 
-import math
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from numbers import Integral
 
 import casadi as ca
 import numpy as np
 
-from models.base import Plant, SaturatingReward, SymbolicPlant
+from models.base import Plant, SaturatingReward, SymbolicPlant, check_params
 from models.registry import register
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -113,21 +111,9 @@ class CartPoleParams:
     initial_std: float = 0.1
 
     def __post_init__(self) -> None:
-        positive = ("cart_mass", "pole_mass", "pole_length", "max_force", "dt",
-                    "reward_width", "initial_std")
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"CartPoleParams.{name} must be positive and finite, "
-                                 f"got {value!r}")
-        for name in ("friction", "gravity"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"CartPoleParams.{name} must be >= 0, got {value!r}")
-        for name in ("episode_steps", "substeps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, Integral) and value >= 1):
-                raise ValueError(f"CartPoleParams.{name} must be an int >= 1, got {value!r}")
+        check_params(self, positive=("cart_mass", "pole_mass", "pole_length", "max_force",
+                                     "dt", "reward_width", "initial_std"),
+                     nonnegative=("friction", "gravity"), counts=("episode_steps", "substeps"))
 
 
 def cartpole_ode(x, u, p: CartPoleParams):

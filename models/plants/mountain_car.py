@@ -50,14 +50,12 @@ Readings of the paper
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from numbers import Integral
 
 import casadi as ca
 import numpy as np
 
-from models.base import SaturatingReward, SymbolicPlant
+from models.base import SaturatingReward, SymbolicPlant, check_params
 from models.registry import register
 
 __all__ = ["GOAL_POSITION", "MountainCar", "MountainCarParams", "mountain_car_ode"]
@@ -113,21 +111,11 @@ class MountainCarParams:
     initial_std_velocity: float = 0.05
 
     def __post_init__(self) -> None:
-        positive = ("engine_power", "thrust", "hill_frequency", "step_time", "dt",
-                    "reward_width", "initial_std_position", "initial_std_velocity")
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"MountainCarParams.{name} must be positive and finite, "
-                                 f"got {value!r}")
-        for name in ("gravity", "start_position", "target_position"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or (name == "gravity" and value < 0):
-                raise ValueError(f"MountainCarParams.{name} is invalid: {value!r}")
-        for name in ("episode_steps", "substeps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, Integral) and value >= 1):
-                raise ValueError(f"MountainCarParams.{name} must be an int >= 1, got {value!r}")
+        check_params(self, positive=("engine_power", "thrust", "hill_frequency", "step_time",
+                                     "dt", "reward_width", "initial_std_position",
+                                     "initial_std_velocity"),
+                     nonnegative=("gravity",), finite=("start_position", "target_position"),
+                     counts=("episode_steps", "substeps"))
 
 
 def mountain_car_ode(x, u, p: MountainCarParams):
