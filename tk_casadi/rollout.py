@@ -141,10 +141,13 @@ def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, the
     gi = mi + list(range(D1, D1 + F))
     n, dg = data.inputs.shape
     kernel = fastkernel.pair_kernel(n, dg) if use_kernel else None
+    if kernel is not None:  # the kernel reads iK through the pair weights only
+        iK, weights = None, pair_weights(data.beta, data.iK, True)
+    else:
+        iK, weights = [ca.DM(data.iK[a]) for a in range(D)], None
     Md, Sd, Vd = gp_moments_graph(
-        ca.DM(data.inputs), ca.DM(data.beta), [ca.DM(data.iK[a]) for a in range(D)],
-        ca.DM(data.log_hyp), mj[gi], sj[gi, gi], True, pair_kernel=kernel,
-        weights=pair_weights(data.beta, data.iK, True) if kernel is not None else None)
+        ca.DM(data.inputs), ca.DM(data.beta), iK, ca.DM(data.log_hyp), mj[gi], sj[gi, gi],
+        True, pair_kernel=kernel, weights=weights)
     C = ca.mtimes(sj[:D, gi], Vd)  # cov[x, Δ]
     # 4. next state
     m_next = m + Md
