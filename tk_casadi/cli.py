@@ -1,4 +1,4 @@
-"""Command-line interface: ``tk-casadi plants | demo | learn``.
+"""Command-line interface: ``tk-casadi plants | demo | learn | export``.
 
 * ``plants`` lists the registered plants and their parameters.
 * ``demo`` is the short main job: it gathers random-action transitions of the cart-pole,
@@ -7,30 +7,20 @@
   Monte-Carlo simulation of the same model. (The Trapper Keeper transfer demo replaces it
   once transfer lands.)
 * ``learn`` runs the PILCO loop on a plant and writes the episode log as JSON.
+* ``export`` writes a run's GP model and policy as CasADi files or C code
+  (:mod:`tk_casadi.cli_export`, which also writes ``learn``'s files, plots and videos).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import os
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 __all__ = ["main"]
-
-
-def _write_json_atomic(path: Path, payload) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2, default=float)
-    os.replace(tmp, path)
 
 
 def _cmd_plants(args) -> int:
@@ -122,34 +112,14 @@ def _cmd_learn(args) -> int:
               f"{rec.search_status}", flush=True)
 
     log = Learner(plant, opts, on_episode=show).run(np.random.default_rng(args.seed))
-    if args.out:
-        payload = {"plant": args.plant, "overrides": overrides, "seed": args.seed,
-                   "options": dataclasses.asdict(opts), "episodes": log.summary(),
-                   "theta": log.theta.tolist()}
-        _write_json_atomic(Path(args.out), payload)
-        print(f"wrote {args.out}")
-    if args.plot:
-        import matplotlib
+    from tk_casadi.cli_export import write_learn_outputs
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(5, 3.2))
-        ax.plot(log.rewards, "o-", label="real")
-        ax.plot([r.predicted_return for r in log.records], "s--", label="predicted")
-        ax.set_xlabel("episode")
-        ax.set_ylabel("episode reward")
-        ax.set_title(f"PILCO on {args.plant}")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(args.plot, dpi=120)
-        print(f"wrote {args.plot}")
+    write_learn_outputs(args, plant, opts, overrides, log)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tk-casadi`` command."""
-    os.environ.setdefault("MUJOCO_GL", "disable")
     parser = argparse.ArgumentParser(prog="tk-casadi", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("plants", help="list the registered plants")
@@ -166,11 +136,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-iter", type=int, default=100, help="IPOPT iterations per episode")
     p.add_argument("--max-time", type=float, default=120.0, help="seconds per policy search")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="write the episode log as JSON")
-    p.add_argument("--plot", default=None, help="write the reward curve as PNG")
+    p.add_argument("--out", default=None,
+                   help="write the episode log, model and policy as JSON (export reads it)")
+    p.add_argument("--plot", default=None,
+                   help="write the reward curve and the last episode's predicted trajectory "
+                        "as PNG")
+    p.add_argument("--video", default=None, metavar="FILE",
+                   help="render the last episode to FILE (.gif, or .mp4 with ffmpeg); needs "
+                        "MUJOCO_GL=egl or osmesa (set to egl if unset)")
+    from tk_casadi.cli_export import add_commands
+
+    handlers = {"plants": _cmd_plants, "demo": _cmd_demo, "learn": _cmd_learn,
+                **add_commands(sub)}
     args = parser.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl" if getattr(args, "video", None) else "disable")
     try:
-        return {"plants": _cmd_plants, "demo": _cmd_demo, "learn": _cmd_learn}[args.command](args)
+        return handlers[args.command](args)
     except (ValueError, TypeError, KeyError) as exc:
         print(f"tk-casadi: error: {exc}", file=sys.stderr)
         return 2

@@ -15,7 +15,12 @@ Errors::
     ├── PlantInputError           (ValueError)        bad state/action given to a plant
     ├── NonFiniteStateError       (FloatingPointError) a plant's state became NaN/Inf
     ├── PhysicsError              (RuntimeError)      the simulator failed; reset() first
-    └── UnknownPlantError         (KeyError)          no plant registered under that name
+    ├── UnknownPlantError         (KeyError)          no plant registered under that name
+    └── ExportError               (DataError)         an export folder cannot be used
+        ├── ExportMissingError                        a file it lists is missing
+        ├── ExportChecksumError                       a file's SHA-256 differs from its record
+        ├── ExportFormatError                         unreadable, incomplete or ill-shaped
+        └── ExportVersionError                        another format or CasADi version
 
 Warnings::
 
@@ -28,11 +33,18 @@ Warnings::
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 __all__ = [
     "CompiledCodeWarning",
     "DataError",
+    "ExportChecksumError",
+    "ExportError",
+    "ExportFormatError",
+    "ExportMissingError",
+    "ExportVersionError",
     "FitWarning",
     "JitterWarning",
     "NonFiniteStateError",
@@ -86,6 +98,42 @@ class PhysicsError(TkCasadiError, RuntimeError):
 
 class UnknownPlantError(TkCasadiError, KeyError):
     """No plant is registered under that name."""
+
+
+class ExportError(DataError):
+    """An export folder (see :mod:`tk_casadi.export`) cannot be used.
+
+    Attributes
+    ----------
+    path : pathlib.Path, the offending file
+    message : str, what is wrong with it
+    """
+
+    def __init__(self, path, message: str) -> None:
+        self.path = Path(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+    def __reduce__(self):  # picklable (errors cross process boundaries in studies)
+        return type(self), (self.path, self.message)
+
+
+class ExportMissingError(ExportError):
+    """A file the export's manifest lists (or the manifest itself) does not exist."""
+
+
+class ExportChecksumError(ExportError):
+    """A file's SHA-256 differs from the manifest's record: altered, replaced or damaged."""
+
+
+class ExportFormatError(ExportError):
+    """A file is unreadable or incomplete, or a Function's signature differs from the
+    manifest's."""
+
+
+class ExportVersionError(ExportError):
+    """The export is of another format version, or was written by another CasADi version
+    than the running one (serialised Functions are tied to CasADi's version)."""
 
 
 class TkCasadiWarning(RuntimeWarning):

@@ -1,0 +1,394 @@
+"""Export of the GP model and policy: values, C code, round trips, refusals."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import models
+import tk_casadi
+from tests.reference.numpy_rollout import np_reward, np_step
+from tests.reference.pilco_moments import gp_moments_ref, gp_predict_ref
+from tests.tk_casadi import rollout_cases as rc
+from tk_casadi import export as ex
+from tk_casadi.errors import (
+    DataError,
+    ExportChecksumError,
+    ExportError,
+    ExportFormatError,
+    ExportMissingError,
+    ExportVersionError,
+    OptionError,
+)
+from tk_casadi.learner import LearningLog
+from tk_casadi.rollout import DynamicsData, augmented_inputs, augmented_moments
+
+ROOT = Path(__file__).resolve().parents[2]
+NAMES = ("gp_predict", "gp_moments", "dynamics", "policy", "closed_loop_step")
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return models.load("cartpole_symbolic")
+
+
+@pytest.fixture(scope="module")
+def bundle(plant):
+    policy = rc.rbf_policy()
+    return ex.ExportBundle(ex.PlantInfo.from_plant(plant), rc.cartpole_model(), policy,
+                           rc.rbf_theta(policy, 0, target_scale=0.5))
+
+
+@pytest.fixture(scope="module")
+def exported(bundle, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    ex.export(bundle, out, ("casadi", "c"))
+    return out
+
+
+def _random_inputs(f: ca.Function, rng: np.random.Generator) -> list[np.ndarray]:
+    """Random arguments of an exported Function; covariance inputs are random SPD."""
+    args = []
+    for i in range(f.n_in()):
+        r, c = f.size_in(i)
+        if r == c and r > 1:
+            A = rng.standard_normal((r, r))
+            args.append(0.02 * A @ A.T + 1e-3 * np.eye(r))
+        else:
+            args.append(rng.standard_normal((r, c)) * 0.5)
+    return args
+
+
+# --------------------------------------------------------------------- values
+def test_functions_are_named_pure_mx_and_prefixed(bundle):
+    fns = ex.build_functions(bundle)
+    assert [f.name for f in fns] == [f"cartpole_symbolic_{n}" for n in NAMES]
+    for f in fns:
+        assert all(g.class_name() in ("MXFunction", "SXFunction")
+                   for g in f.function.find_functions())
+        assert list(f.function.name_in()) == [n for n, _ in f.inputs]
+        assert all(meaning for _, meaning in f.inputs + f.outputs)
+
+
+def test_functions_match_independent_references(bundle, plant):
+    """Each exported Function against the loop references of tests/reference."""
+    fn = {f.name.removeprefix("cartpole_symbolic_"): f.function
+          for f in ex.build_functions(bundle)}
+    model, policy, theta = bundle.model, bundle.policy, bundle.theta
+    X, Y, H = (np.asarray(a) for a in (model.inputs, model.targets, model.log_hyp))
+    spec = bundle.plant.spec()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        xs = rng.standard_normal(4) * rc.TRAIN_STD
+        u = rng.uniform(-1, 1, 1)
+        z = np.concatenate([augmented_inputs(spec, xs)[0], u])
+        mean, var = gp_predict_ref(X, Y, H, z)
+        out = fn["gp_predict"](z)
+        np.testing.assert_allclose(np.array(out[0]).ravel(), mean, atol=1e-10)
+        np.testing.assert_allclose(np.array(out[1]).ravel(), var, atol=1e-10)
+        out = fn["dynamics"](xs, u)
+        np.testing.assert_allclose(np.array(out[0]).ravel(), xs + mean, atol=1e-10)
+        np.testing.assert_allclose(np.array(out[1]).ravel(), var, atol=1e-10)
+        np.testing.assert_allclose(
+            np.array(fn["policy"](xs)).ravel(),
+            rc.action_np(policy, theta, augmented_inputs(spec, xs))[0], atol=1e-10)
+        A = rng.standard_normal((6, 6))
+        s = 0.01 * A @ A.T
+        M, S, V = gp_moments_ref(X, Y, H, z, s)
+        out = fn["gp_moments"](z, s)
+        for got, want in zip(out, (M, S, V), strict=True):
+            np.testing.assert_allclose(np.array(got).reshape(np.shape(want)), want, atol=1e-9)
+        m0, s0 = xs * 0.1, np.diag([0.01, 0.02, 0.01, 0.03])
+        m1, s1 = np_step(DynamicsData.from_model(model), policy, spec, theta, m0, s0)
+        ma, sa = augmented_moments(spec, m1, s1)
+        out = fn["closed_loop_step"](m0, s0)
+        np.testing.assert_allclose(np.array(out[0]).ravel(), m1, atol=1e-9)
+        np.testing.assert_allclose(np.array(out[1]), s1, atol=1e-9)
+        assert float(out[2]) == pytest.approx(
+            np_reward(ma, sa, spec.reward_target, spec.reward_W), abs=1e-9)
+
+
+def test_check_pure_refuses_the_compiled_routine(bundle):
+    from tk_casadi.compiled import disabled
+    from tk_casadi.rollout import build_step_function
+
+    step = build_step_function(DynamicsData.from_model(bundle.model), bundle.policy,
+                               bundle.plant.spec(), use_kernel=True)
+    if disabled() or not step.find_functions():
+        pytest.skip("compiled routine unavailable: nothing impure to refuse")
+    with pytest.raises(ExportFormatError, match="pure MX"):
+        ex.check_pure(step)
+
+
+# ---------------------------------------------------------------------- C code
+@pytest.fixture(scope="module")
+def c_program(exported):
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    manifest = json.loads((exported / "manifest.json").read_text())
+    cdir = exported / manifest["c"]["build_directory"]
+    # the manifest's own build line, at -O0 to keep the suite fast (-O2 compiles the same
+    # code, in ~6 s instead of ~1 s; the export tutorial runs the line as written)
+    cmd = manifest["c"]["build"].replace("-O2", "-O0")
+    subprocess.run(cmd, shell=True, cwd=cdir, check=True, capture_output=True)
+    return cdir / "cartpole_symbolic_example"
+
+
+def test_generated_c_agrees_with_python_to_1e10(bundle, c_program):
+    rng = np.random.default_rng(11)
+    for f in ex.build_functions(bundle):
+        fun = f.function
+        for _ in range(3):
+            args = _random_inputs(fun, rng)
+            text = " ".join(f"{v:.17g}" for a in args for v in np.ravel(a, order="F"))
+            run = subprocess.run([str(c_program), f.name], input=text, text=True,
+                                 capture_output=True, check=True)
+            lines = run.stdout.strip().splitlines()
+            want = fun.call(args)
+            assert len(lines) == fun.n_out(), f.name
+            for line, w in zip(lines, want, strict=True):
+                got = np.array(line.split(), dtype=float)
+                np.testing.assert_allclose(got, np.array(ca.DM(w).nonzeros()), rtol=0,
+                                           atol=1e-10, err_msg=f.name)
+
+
+def test_example_main_runs_the_policy_at_the_initial_state(bundle, c_program):
+    run = subprocess.run([str(c_program)], text=True, capture_output=True, check=True)
+    lines = run.stdout.splitlines()
+    u = float(lines[1].split()[1])
+    want = rc.action_np(bundle.policy, bundle.theta,
+                        augmented_inputs(bundle.plant.spec(), bundle.plant.initial_mean))
+    assert u == pytest.approx(float(want[0, 0]), abs=1e-5)  # printed with %.6g
+    assert subprocess.run([str(c_program), "nope"], capture_output=True).returncode == 2
+
+
+# ---------------------------------------------------------------- round trips
+def test_casadi_round_trip_in_a_fresh_process(bundle, exported, tmp_path):
+    rng = np.random.default_rng(5)
+    fns = ex.build_functions(bundle)
+    inputs = {f.name: _random_inputs(f.function, rng) for f in fns}
+    np.savez(tmp_path / "inputs.npz",
+             **{f"{k}__{i}": a for k, v in inputs.items() for i, a in enumerate(v)})
+    script = textwrap.dedent(f"""
+        import numpy as np
+        from tk_casadi.export import load
+        exp = load({str(exported)!r})
+        data = np.load({str(tmp_path / "inputs.npz")!r})
+        out = {{}}
+        for name, f in exp.functions.items():
+            args = [data[f"{{name}}__{{i}}"] for i in range(f.n_in())]
+            for i, r in enumerate(f.call(args)):
+                out[f"{{name}}__{{i}}"] = np.array(r)
+        np.savez({str(tmp_path / "outputs.npz")!r}, **out)
+    """)
+    subprocess.run([sys.executable, "-c", script], check=True, cwd=ROOT)
+    got = np.load(tmp_path / "outputs.npz")
+    for f in fns:
+        want = f.function.call(inputs[f.name])
+        for i, w in enumerate(want):
+            np.testing.assert_array_equal(got[f"{f.name}__{i}"], np.array(w))
+
+
+def test_load_gives_named_functions_and_plant(exported, bundle):
+    loaded = ex.load(exported)
+    assert loaded["policy"] is loaded["cartpole_symbolic_policy"]
+    assert loaded.plant.state_names == ("x", "x_dot", "theta", "theta_dot")
+    assert loaded.plant.input_names == ("x", "x_dot", "theta_dot", "sin(theta)",
+                                        "cos(theta)")
+    m = loaded.manifest
+    assert m["functions"]["cartpole_symbolic_gp_moments"]["outputs"][2]["shape"] == [6, 4]
+    assert m["versions"]["casadi"] == ca.__version__
+    assert m["source"] == {"kind": "python"}
+    assert set(m["files"]) == {f"casadi/cartpole_symbolic_{n}.casadi" for n in NAMES} | {
+        "c/cartpole_symbolic.c", "c/cartpole_symbolic.h", "c/main.c"}
+    with pytest.raises(KeyError, match="no exported function"):
+        loaded["nope"]
+
+
+# ------------------------------------------------------------------- refusals
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rewrite_manifest(folder: Path, edit) -> None:
+    """Edit the manifest and re-seal it (a consistent manifest of other content)."""
+    import hashlib
+
+    path = folder / "manifest.json"
+    m = json.loads(path.read_text())
+    m.pop("manifest_sha256")
+    edit(m)
+    m["manifest_sha256"] = hashlib.sha256(
+        json.dumps(m, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    path.write_text(json.dumps(m))
+
+
+def test_tampered_file_is_refused_before_loading(exported, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    f = d / "casadi" / "cartpole_symbolic_policy.casadi"
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    f.write_bytes(bytes(data))
+    with pytest.raises(ExportChecksumError, match="cartpole_symbolic_policy.casadi") as err:
+        ex.load(d)
+    assert err.value.path == f
+
+
+def test_missing_file_is_refused(exported, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    (d / "casadi" / "cartpole_symbolic_gp_moments.casadi").unlink()
+    with pytest.raises(ExportMissingError, match="missing"):
+        ex.load(d)
+    shutil.rmtree(d / "casadi")
+    (d / "manifest.json").unlink()
+    with pytest.raises(ExportMissingError, match="manifest"):
+        ex.verify(d)
+
+
+def test_manifest_of_another_version_is_refused(exported, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    _rewrite_manifest(d, lambda m: m.update(format_version=ex.FORMAT_VERSION + 1))
+    with pytest.raises(ExportVersionError, match="format_version"):
+        ex.load(d)
+    d = _copy(exported, tmp_path / "f")
+    _rewrite_manifest(d, lambda m: m["versions"].update(casadi="2.4.3"))
+    ex.verify(d)  # checksums and shapes are fine: only loading is refused
+    with pytest.raises(ExportVersionError, match="CasADi 2.4.3"):
+        ex.load(d)
+
+
+def test_edited_or_inconsistent_manifest_is_refused(exported, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    m = json.loads((d / "manifest.json").read_text())
+    m["plant"]["dt"] = 0.2  # edited without re-sealing
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ExportChecksumError, match="manifest_sha256"):
+        ex.verify(d)
+
+    def wrong_shape(m):
+        m["functions"]["cartpole_symbolic_policy"]["inputs"][0]["shape"] = [5, 1]
+
+    d = _copy(exported, tmp_path / "f")
+    _rewrite_manifest(d, wrong_shape)
+    with pytest.raises(ExportFormatError, match="do not fit the plant"):
+        ex.verify(d)
+
+    def swapped(m):  # the policy's entry names the dynamics file (its checksum is right)
+        fns = m["functions"]
+        fns["cartpole_symbolic_policy"]["file"] = fns["cartpole_symbolic_dynamics"]["file"]
+
+    d = _copy(exported, tmp_path / "g")
+    _rewrite_manifest(d, swapped)
+    with pytest.raises(ExportFormatError, match="is not the manifest's"):
+        ex.load(d)
+
+    d = _copy(exported, tmp_path / "h")
+    _rewrite_manifest(d, lambda m: m["files"].update({"../outside.txt": "0" * 64}))
+    with pytest.raises(ExportFormatError, match="outside"):
+        ex.verify(d)
+    d = _copy(exported, tmp_path / "i")
+    (d / "manifest.json").write_text("{not json")
+    with pytest.raises(ExportFormatError, match="JSON"):
+        ex.verify(d)
+    assert issubclass(ExportFormatError, ExportError) and issubclass(ExportError, DataError)
+
+
+def test_c_only_export_verifies_but_does_not_load(bundle, tmp_path):
+    ex.export(bundle, tmp_path, ("c",))
+    manifest = ex.verify(tmp_path)
+    assert manifest["formats"] == ["c"] and not (tmp_path / "casadi").exists()
+    with pytest.raises(ExportFormatError, match="format 'casadi'"):
+        ex.load(tmp_path)
+    with pytest.raises(OptionError, match="formats"):
+        ex.export(bundle, tmp_path, ("matlab",))
+
+
+# ------------------------------------------------------------- sources of data
+def _log(bundle) -> LearningLog:
+    return LearningLog(plant_name="cartpole_symbolic", records=[], policy=bundle.policy,
+                       theta=bundle.theta, model=bundle.model, spec=bundle.plant.spec(40))
+
+
+def test_run_file_round_trip_rebuilds_the_same_model(bundle, plant, tmp_path):
+    from tk_casadi.results import write_json_atomic
+
+    record = ex.run_record(_log(bundle), plant)
+    path = write_json_atomic(tmp_path / "run.json",
+                             {"theta": bundle.theta.tolist(), "seed": 7, **record})
+    again = ex.read_run(path)
+    np.testing.assert_array_equal(again.model.inputs, bundle.model.inputs)
+    np.testing.assert_array_equal(again.model.log_hyp, bundle.model.log_hyp)
+    np.testing.assert_array_equal(again.theta, bundle.theta)
+    assert again.source["kind"] == "run" and again.source["seed"] == 7
+    assert len(again.source["sha256"]) == 64
+    x = np.array([0.1, -0.2, 0.3, 0.4])
+    for a, b in zip(ex.build_functions(again), ex.build_functions(bundle), strict=True):
+        if a.name.endswith("_policy"):
+            assert float(a.function(x)) == float(b.function(x))
+    write_json_atomic(tmp_path / "old.json", {"theta": [0.0]})
+    with pytest.raises(DataError, match="lacks"):
+        ex.read_run(tmp_path / "old.json")
+    bad = dict(record, model=dict(record["model"], log_hyp=[[1.0]]))
+    write_json_atomic(tmp_path / "bad.json", {"theta": bundle.theta.tolist(), **bad})
+    with pytest.raises(DataError, match="bad.json"):
+        ex.read_run(tmp_path / "bad.json")
+
+
+def test_bundle_checks_sizes(bundle):
+    with pytest.raises(DataError, match="theta"):
+        ex.ExportBundle(bundle.plant, bundle.model, bundle.policy, bundle.theta[:-1])
+    wide = rc.RBFPolicy.for_bounds(6, [-1.0], [1.0], n_basis=2)
+    with pytest.raises(DataError, match="policy maps 6 inputs"):
+        ex.ExportBundle(bundle.plant, bundle.model, wide, np.zeros(wide.n_params))
+
+
+def test_from_source_artifact_uses_all_transitions(bundle, plant):
+    m = bundle.model
+    art = SimpleNamespace(inputs=m.inputs, targets=m.targets, log_hyp=m.log_hyp,
+                          theta=bundle.theta, model_inputs=(0, 1, 3, 4, 5),
+                          plant_name="cartpole_symbolic", policy=lambda: bundle.policy)
+    b = ex.ExportBundle.from_source_artifact(art, plant)
+    assert b.source == {"kind": "source-artefact"}
+    np.testing.assert_array_equal(b.model.posterior.beta, m.posterior.beta)
+    with pytest.raises(DataError, match="plant"):
+        ex.ExportBundle.from_source_artifact(
+            SimpleNamespace(**{**vars(art), "plant_name": "cartpole"}), plant)
+
+
+def test_cli_export_of_a_learn_run(tmp_path, capsys):
+    from tk_casadi.cli import main
+
+    run = tmp_path / "run.json"
+    assert main(["learn", "--plant", "cartpole_symbolic", "--episodes", "1", "--basis", "3",
+                 "--horizon", "5", "--max-iter", "2", "--out", str(run)]) == 0
+    rec = json.loads(run.read_text())
+    assert {"plant_info", "model", "policy"} <= set(rec)
+    assert len(rec["model"]["inputs"]) == 40  # the random episode the model was fitted on
+    assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 0
+    loaded = ex.load(tmp_path / "e")
+    assert loaded.manifest["source"]["path"] == str(run.resolve())
+    assert "cartpole_symbolic_policy" in capsys.readouterr().out
+    assert main(["export", str(tmp_path / "none.json"), "--out", str(tmp_path / "f")]) == 2
+
+
+def test_cli_export_of_a_source_artefact(tmp_path):
+    pytest.importorskip("tk_casadi.transfer")
+    folder = Path(tk_casadi.__file__).parent / "data" / "cartpole_source"
+    if not folder.is_dir():
+        pytest.skip("no shipped source artefact")
+    from tk_casadi.cli import main
+
+    assert main(["export", str(folder), "--format", "casadi", "--out", str(tmp_path)]) == 0
+    loaded = ex.load(tmp_path)
+    assert loaded.manifest["source"]["kind"] == "source-artefact"
+    assert loaded.manifest["model"]["n_points"] > 0
