@@ -1,0 +1,243 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Model-predictive control with the learned GP model
+#
+# PILCO's product is a policy, but its GP dynamics model is useful on its own: here it is
+# the prediction model of an IPOPT-solved MPC that swings up and balances the dm-control
+# cart-pole, compared in closed loop with the RBF policy learned on the same model.
+#
+# **Formulation.** Every control step solves, with CasADi's `Opti` and IPOPT,
+#
+#     minimise    sum_{k=1..N} (1 - exp(-|tip(x_k) - tip*|^2 / (2 w^2))) + rho u_{k-1}^2
+#     subject to  x_0 = measured state,  x_{k+1} = f(x_k, u_k),  -1 <= u_k <= 1,
+#
+# with **mean propagation**: `f` is the GP's predicted mean of the next state (the
+# exported `cartpole_dynamics` function), so the MPC plans on the model's most likely
+# trajectory and ignores its uncertainty (moment matching would carry the variance, at a
+# higher cost per iteration). The cost is PILCO's saturating cost on the pole tip's
+# distance to the upright target, with a wider `w` than the task's 0.25 m so that the
+# gradient is informative from the bottom, plus a small action penalty. The first action
+# is applied, the solution is shifted and reused as the next initial guess.
+#
+# `--quick` (or `TK_CASADI_QUICK=1`) runs one start for 2.5 s instead of ten starts for
+# 4 s each.
+
+# %%
+# %matplotlib inline
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+QUICK = "--quick" in sys.argv or os.environ.get("TK_CASADI_QUICK") == "1"
+OUT = Path(os.environ.get("TK_CASADI_TUTORIAL_OUT") or tempfile.mkdtemp(prefix="tutorial_"))
+OUT.mkdir(parents=True, exist_ok=True)
+
+
+def tutorial_dir() -> Path:
+    """This file's folder (also when run as a notebook from the repository or docs)."""
+    if "__file__" in globals():
+        return Path(__file__).resolve().parent
+    for cand in (Path.cwd(), Path.cwd() / "docs" / "tutorials"):
+        if (cand / "data").is_dir():
+            return cand
+    raise FileNotFoundError("run this tutorial from the repository or docs/tutorials")
+
+
+import casadi as ca  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import models  # noqa: E402
+from tk_casadi import export as ex  # noqa: E402
+
+STARTS = 1 if QUICK else 10      # initial states drawn from the plant's distribution
+STEPS = 25 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
+HORIZON = 15                     # MPC prediction steps (1.5 s)
+WIDTH = 0.5                      # m, width of the MPC's saturating cost
+RHO = 0.01                       # action penalty
+
+# %% [markdown]
+# ## The learned model
+#
+# This is the only line that chooses the model: the final model (and policy) of a PILCO
+# run on the cart-pole (`tk-casadi learn --plant cartpole --episodes 4 --basis 50
+# --max-iter 150 --max-time 400 --seed 4 --out ...`). Any other bundle of a GP model and
+# a policy for a plant works the same, e.g. one learned with transfer; the plant below is
+# built from the bundle's recorded parameters.
+
+# %%
+bundle = ex.read_run(tutorial_dir() / "data" / "cartpole_pilco_run.json")
+
+# %%
+plant = models.load(bundle.plant.name, **bundle.plant.params)
+print(f"{bundle.plant.name} {bundle.plant.params}")
+print(f"GP on {bundle.model.n_points} transitions; {type(bundle.policy).__name__}")
+
+# %% [markdown]
+# The MPC uses the exported, reloaded functions: what works here works for a CasADi
+# program that only has the export folder.
+
+# %%
+ex.export(bundle, OUT / "mpc_export", formats=("casadi",))
+loaded = ex.load(OUT / "mpc_export")
+dynamics = loaded["dynamics"]   # (x, u) -> (mean of the next state, variance)
+policy = loaded["policy"]       # x -> u
+print(dynamics)
+
+# %% [markdown]
+# ## The MPC problem
+#
+# Built once with the initial state as a parameter; each control step only changes the
+# parameter value and the initial guess.
+
+# %%
+l = plant.params.pole_length
+D, F = plant.state_dim, plant.action_dim
+
+
+def tip_error(x):
+    """Pole tip minus the upright target tip (0, l) (theta = pi upright)."""
+    return ca.vertcat(x[0] + l * ca.sin(x[2]), -l * ca.cos(x[2]) - l)
+
+
+opti = ca.Opti()
+X = opti.variable(D, HORIZON + 1)
+U = opti.variable(F, HORIZON)
+x_now = opti.parameter(D)
+cost = 0
+opti.subject_to(X[:, 0] == x_now)
+for k in range(HORIZON):
+    opti.subject_to(X[:, k + 1] == dynamics(X[:, k], U[:, k])[0])
+    cost += 1 - ca.exp(-ca.sumsqr(tip_error(X[:, k + 1])) / (2 * WIDTH**2))
+    cost += RHO * ca.sumsqr(U[:, k])
+opti.subject_to(opti.bounded(plant.action_low[0], U, plant.action_high[0]))
+opti.minimize(cost)
+opti.solver("ipopt", {"print_time": False},
+            {"print_level": 0, "sb": "yes", "max_iter": 100, "tol": 1e-6,
+             "acceptable_tol": 1e-4})
+
+
+class MPC:
+    """Receding-horizon controller with a shifted warm start."""
+
+    def __init__(self, x0: np.ndarray) -> None:
+        self.X = np.tile(np.asarray(x0, float)[:, None], (1, HORIZON + 1))
+        self.U = np.zeros((F, HORIZON))
+        self.iterations: list[int] = []
+        self.seconds: list[float] = []
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        self.X[:, 0] = x
+        opti.set_value(x_now, x)
+        opti.set_initial(X, self.X)
+        opti.set_initial(U, self.U)
+        t0 = time.perf_counter()
+        try:
+            sol = opti.solve()
+            Xs, Us = sol.value(X), sol.value(U)
+        except RuntimeError:  # no convergence in max_iter: use the last iterate
+            Xs, Us = opti.debug.value(X), opti.debug.value(U)
+        self.seconds.append(time.perf_counter() - t0)
+        self.iterations.append(int(opti.stats()["iter_count"]))
+        Us = np.reshape(Us, (F, HORIZON))
+        self.X = np.hstack([Xs[:, 1:], Xs[:, -1:]])
+        self.U = np.hstack([Us[:, 1:], Us[:, -1:]])
+        return Us[:, 0]
+
+
+# %% [markdown]
+# ## Closed loop on the simulator
+#
+# Both controllers start from the same initial states, drawn from the plant's
+# initial-state distribution `N(0, 0.1^2 I)` (pole hanging down).
+
+# %%
+def run(controller, x0: np.ndarray) -> np.ndarray:
+    x = plant.reset(np.random.default_rng(0), x0=x0)
+    states = [x]
+    for _ in range(STEPS):
+        x = plant.step(np.clip(controller(x), plant.action_low, plant.action_high))
+        states.append(x)
+    return np.array(states)
+
+
+def reward(states: np.ndarray) -> float:
+    return float(sum(plant.reward(x) for x in states[1:]))
+
+
+def tip_distance(states: np.ndarray) -> np.ndarray:
+    return np.array([plant.distance(x) for x in states])
+
+
+starts = np.random.default_rng(2026).multivariate_normal(plant.initial_mean,
+                                                         plant.initial_cov, size=STARTS)
+results = []
+for i, x0 in enumerate(starts):
+    mpc = MPC(x0)
+    X_mpc = run(mpc, x0)
+    X_pol = run(lambda x: np.array(policy(x)).ravel(), x0)
+    results.append((X_mpc, X_pol, mpc))
+    print(f"start {i}: reward MPC {reward(X_mpc):5.1f}, RBF policy {reward(X_pol):5.1f}   "
+          f"(MPC: median {np.median(mpc.seconds):.2f} s, {int(np.median(mpc.iterations))} "
+          f"IPOPT iterations per step; tip in the last second <= "
+          f"{tip_distance(X_mpc)[-10:].max():.3f} m)")
+
+# %% [markdown]
+# The task's success criterion: the tip within 0.1 m of the target for the whole last
+# second.
+
+# %%
+up_mpc = [bool(tip_distance(r[0])[-10:].max() < 0.1) for r in results]
+up_pol = [bool(tip_distance(r[1])[-10:].max() < 0.1) for r in results]
+print(f"upright at the end: MPC {sum(up_mpc)} of {STARTS}, RBF policy {sum(up_pol)} of "
+      f"{STARTS}")
+assert up_mpc[0], "the MPC did not bring the pole upright from the first start"
+if STARTS > 1:
+    from scipy import stats
+
+    diff = np.array([reward(a) - reward(b) for a, b, _ in results])
+    half = stats.t.ppf(0.975, STARTS - 1) * diff.std(ddof=1) / np.sqrt(STARTS)
+    print(f"reward MPC - RBF policy over {STARTS} starts: {diff.mean():.2f} "
+          f"(95 % interval {diff.mean() - half:.2f} .. {diff.mean() + half:.2f})")
+
+# %%
+t = plant.dt * np.arange(STEPS + 1)
+fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
+for i, (X_mpc, X_pol, _) in enumerate(results):
+    kw = {"alpha": 0.8 if i == 0 else 0.3, "lw": 1.5 if i == 0 else 0.8}
+    axes[0].plot(t, tip_distance(X_mpc), "C0", label="MPC" if i == 0 else None, **kw)
+    axes[0].plot(t, tip_distance(X_pol), "C1", label="RBF policy" if i == 0 else None, **kw)
+    axes[1].plot(t, X_mpc[:, 2], "C0", **kw)
+    axes[1].plot(t, X_pol[:, 2], "C1", **kw)
+    axes[2].plot(t, X_mpc[:, 0], "C0", **kw)
+    axes[2].plot(t, X_pol[:, 0], "C1", **kw)
+axes[0].axhline(0.1, color="k", ls=":", lw=0.8)
+axes[0].set_ylabel("tip distance to target (m)")
+axes[1].set_ylabel("theta (rad)")
+axes[2].set_ylabel("cart position x (m)")
+for ax in axes:
+    ax.set_xlabel("time (s)")
+axes[0].legend()
+fig.suptitle("closed loop on the dm-control cart-pole: MPC on the GP mean vs the RBF policy")
+fig.tight_layout()
+fig.savefig(OUT / "mpc_gp.png", dpi=110)
+plt.show()
+
+# %% [markdown]
+# **Cost.** The MPC solves a 75-variable NLP at every step (tenths of a second here, the
+# median is printed above), the policy is one kernel evaluation: the learned policy is
+# what runs in real time at `dt = 0.1 s`; the MPC shows what the model alone supports.
