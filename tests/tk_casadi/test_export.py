@@ -379,6 +379,12 @@ def test_cli_export_of_a_learn_run(tmp_path, capsys):
     assert loaded.manifest["source"]["path"] == str(run.resolve())
     assert "cartpole_symbolic_policy" in capsys.readouterr().out
     assert main(["export", str(tmp_path / "none.json"), "--out", str(tmp_path / "f")]) == 2
+    assert "neither a result file nor a folder" in capsys.readouterr().err
+    try:
+        import tk_casadi.transfer  # noqa: F401
+    except ImportError:  # a folder is a source artefact, which needs the transfer package
+        assert main(["export", str(tmp_path / "e"), "--out", str(tmp_path / "g")]) == 2
+        assert "tk_casadi.transfer" in capsys.readouterr().err
 
 
 def test_cli_export_of_a_source_artefact(tmp_path):

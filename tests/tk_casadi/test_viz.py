@@ -113,3 +113,22 @@ def test_rendered_frames_are_not_blank(tmp_path):
     # the pole hanging, upright and sideways gives three different pictures
     assert np.abs(frames[0].astype(int) - frames[1]).mean() > 0.5
     assert np.abs(frames[1].astype(int) - frames[2]).mean() > 0.5
+
+
+def test_learn_video_writes_a_gif_of_the_last_episode(tmp_path):
+    """``tk-casadi learn --video`` (MUJOCO_GL unset: the command picks EGL)."""
+    gif = tmp_path / "run.gif"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    run = subprocess.run([sys.executable, "-m", "tk_casadi.cli", "learn", "--plant",
+                          "cartpole", "--episodes", "1", "--basis", "3", "--horizon", "5",
+                          "--max-iter", "2", "--video", str(gif)], env=env, cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    if run.returncode != 0 and "MUJOCO_GL" in run.stderr + run.stdout:
+        pytest.skip("no offscreen renderer here")
+    assert run.returncode == 0, run.stderr[-2000:]
+    from PIL import Image
+
+    with Image.open(gif) as im:
+        assert im.n_frames >= 2
+        frame = np.asarray(im.convert("RGB"))
+        assert frame.std() > 5
