@@ -340,12 +340,14 @@ class ExportBundle:
 
     def __post_init__(self) -> None:
         info = self.plant
-        d = len(info.model_inputs)
-        D, F = info.state_dim, info.action_dim
         if not isinstance(info, PlantInfo):
             raise DataError("ExportBundle.plant must be a PlantInfo")
         if not isinstance(self.model, GPModel):
             raise DataError("ExportBundle.model must be a tk_casadi.gp.GPModel")
+        if not isinstance(self.policy, Policy):
+            raise DataError("ExportBundle.policy must be a tk_casadi.policy.Policy")
+        d = len(info.model_inputs)
+        D, F = info.state_dim, info.action_dim
         if self.model.input_dim != d + F or self.model.output_dim != D:
             raise DataError(f"the GP model maps {self.model.input_dim} inputs to "
                             f"{self.model.output_dim} outputs; the plant needs {d + F} "
@@ -751,13 +753,22 @@ def _write_c(fns: list[ExportedFunction], bundle: ExportBundle, cdir: Path) -> d
 
 
 # ------------------------------------------------------------------------ export
+def _is_export(folder: Path) -> bool:
+    """Whether ``folder`` holds a manifest of this format (any version)."""
+    try:
+        return json.loads((folder / MANIFEST).read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def export(bundle: ExportBundle, directory: str | os.PathLike,
            formats: Iterable[str] = ("casadi",)) -> Path:
     """Write the bundle's Functions into ``directory`` as ``.casadi`` files and/or C.
 
-    The folder is created if needed; the ``casadi/`` and ``c/`` subfolders and the
-    manifest of an earlier export there are replaced. The manifest is written last, so
-    an interrupted export is refused by :func:`load`.
+    The folder is created if needed. It must be new, empty or an earlier export (whose
+    manifest and ``casadi/`` and ``c/`` subfolders are then replaced); any other
+    non-empty folder is refused. The manifest is written last, so an interrupted export
+    is refused by :func:`load`.
 
     Parameters
     ----------
@@ -775,6 +786,9 @@ def export(bundle: ExportBundle, directory: str | os.PathLike,
         raise OptionError(f"formats must be a non-empty selection of {FORMATS}, got "
                           f"{formats!r}")
     out = Path(directory)
+    if out.exists() and any(out.iterdir()) and not _is_export(out):
+        raise OptionError(f"{out} is not empty and holds no tk_casadi export: choose a new "
+                          f"or empty folder (an earlier export there is replaced)")
     out.mkdir(parents=True, exist_ok=True)
     (out / MANIFEST).unlink(missing_ok=True)
     for sub in FORMATS:

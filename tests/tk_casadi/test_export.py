@@ -313,6 +313,19 @@ def test_c_only_export_verifies_but_does_not_load(bundle, tmp_path):
         ex.export(bundle, tmp_path, ("matlab",))
 
 
+def test_export_replaces_an_export_but_not_another_folder(bundle, tmp_path):
+    ex.export(bundle, tmp_path / "e", ("c",))
+    ex.export(bundle, tmp_path / "e", ("casadi",))  # an earlier export is replaced
+    assert not (tmp_path / "e" / "c").exists()
+    assert ex.load(tmp_path / "e").manifest["formats"] == ["casadi"]
+    other = tmp_path / "mine"
+    (other / "c").mkdir(parents=True)
+    (other / "c" / "precious.c").write_text("int main(void) { return 0; }")
+    with pytest.raises(OptionError, match="holds no tk_casadi export"):
+        ex.export(bundle, other, ("c",))
+    assert (other / "c" / "precious.c").is_file()
+
+
 # ------------------------------------------------------------- sources of data
 def _log(bundle) -> LearningLog:
     return LearningLog(plant_name="cartpole_symbolic", records=[], policy=bundle.policy,
