@@ -30,7 +30,7 @@
 # gradient is informative from the bottom, plus a small action penalty. The first action
 # is applied, the solution is shifted and reused as the next initial guess.
 #
-# `--quick` (or `TK_CASADI_QUICK=1`) runs one start for 2.5 s instead of ten starts for
+# `--quick` (or `TK_CASADI_QUICK=1`) runs one start for 3 s instead of ten starts for
 # 4 s each.
 
 # %%
@@ -65,7 +65,7 @@ import models  # noqa: E402
 from tk_casadi import export as ex  # noqa: E402
 
 STARTS = 1 if QUICK else 10      # initial states drawn from the plant's distribution
-STEPS = 25 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
+STEPS = 30 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
 HORIZON = 15                     # MPC prediction steps (1.5 s)
 WIDTH = 0.5                      # m, width of the MPC's saturating cost
 RHO = 0.01                       # action penalty
@@ -239,6 +239,7 @@ fig.savefig(OUT / "mpc_gp.png", dpi=110)
 plt.show()
 
 # %% [markdown]
-# **Cost.** The MPC solves a 75-variable NLP at every step (tenths of a second here, the
-# median is printed above), the policy is one kernel evaluation: the learned policy is
-# what runs in real time at `dt = 0.1 s`; the MPC shows what the model alone supports.
+# **Cost.** The MPC solves a 79-variable NLP at every control step (the median time per
+# step is printed above; compare it with the control period `dt = 0.1 s`), while the
+# policy is one evaluation of an RBF network. The MPC needs no policy search, only the
+# model; the policy needs no solver on board.
