@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -39,6 +40,8 @@ def test_tutorials_are_jupytext_percent_scripts():
 @pytest.mark.slow
 @pytest.mark.parametrize("path", TUTORIALS, ids=lambda p: p.stem)
 def test_tutorial_runs_at_quick_size(path, tmp_path):
+    if path.name == "export_c.py" and shutil.which("gcc") is None:
+        pytest.skip("the export tutorial compiles C with gcc")
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # each picks its own
     env.update(TK_CASADI_QUICK="1", TK_CASADI_TUTORIAL_OUT=str(tmp_path), MPLBACKEND="Agg",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])))

@@ -406,7 +406,7 @@ class ExportBundle:
             p = Path(path)
             source["path"] = str(p.resolve())
             if (p / MANIFEST).is_file():
-                source["manifest_sha256"] = _sha256(p / MANIFEST)
+                source["manifest_file_sha256"] = _sha256(p / MANIFEST)
         return cls(plant=info, model=model, policy=artifact.policy(), theta=artifact.theta,
                    source=source)
 

@@ -400,6 +400,32 @@ def test_cli_export_of_a_learn_run(tmp_path, capsys):
         assert "tk_casadi.transfer" in capsys.readouterr().err
 
 
+def test_cli_export_of_a_folder_reads_it_with_the_transfer_package(bundle, tmp_path,
+                                                                  monkeypatch):
+    """The CLI path for source artefacts, with a stand-in for ``tk_casadi.transfer``."""
+    import types
+
+    from tk_casadi.cli import main
+
+    m = bundle.model
+    art = SimpleNamespace(inputs=m.inputs, targets=m.targets, log_hyp=m.log_hyp,
+                          theta=bundle.theta, model_inputs=(0, 1, 3, 4, 5),
+                          plant_name="cartpole_symbolic", plant_params={"pole_mass": 0.5},
+                          policy=lambda: bundle.policy)
+    seen = []
+    fake = types.ModuleType("tk_casadi.transfer")
+    fake.load_source = lambda path: seen.append(Path(path)) or art
+    monkeypatch.setitem(sys.modules, "tk_casadi.transfer", fake)
+    folder = tmp_path / "artefact"
+    folder.mkdir()
+    (folder / "manifest.json").write_text("{}")
+    assert main(["export", str(folder), "--out", str(tmp_path / "e")]) == 0
+    assert seen == [folder]
+    source = ex.load(tmp_path / "e").manifest["source"]
+    assert source["kind"] == "source-artefact" and source["path"] == str(folder.resolve())
+    assert len(source["manifest_file_sha256"]) == 64
+
+
 def test_cli_export_of_a_source_artefact(tmp_path):
     pytest.importorskip("tk_casadi.transfer")
     folder = Path(tk_casadi.__file__).parent / "data" / "cartpole_source"
