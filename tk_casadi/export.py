@@ -417,7 +417,8 @@ def run_record(log: LearningLog, plant: Plant) -> dict:
     ``plant_info`` (:meth:`PlantInfo.to_dict`), ``model`` (the final GP's training
     ``inputs`` (n, d), ``targets`` (n, D) and ``log_hyp`` (d+2, D)) and ``policy`` (class,
     sizes, action bounds); the policy parameters are the file's ``theta``. JSON numbers
-    round-trip exactly, so :func:`read_run` rebuilds the very same model.
+    round-trip exactly, so :func:`read_run` rebuilds the very same model and actions (the
+    RBF length-scale bounds of the search are not recorded: they do not change actions).
     """
     if log.model is None:
         raise DataError("the run has no fitted model (no controlled episode)")
