@@ -144,10 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--video", default=None, metavar="FILE",
                    help="render the last episode to FILE (.gif, or .mp4 with ffmpeg); needs "
                         "MUJOCO_GL=egl or osmesa (set to egl if unset)")
-    from tk_casadi.cli_export import add_commands
+    from tk_casadi import cli_export
 
     handlers = {"plants": _cmd_plants, "demo": _cmd_demo, "learn": _cmd_learn,
-                **add_commands(sub)}
+                **cli_export.add_commands(sub)}
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl" if getattr(args, "video", None) else "disable")
     try:
