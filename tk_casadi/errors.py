@@ -16,10 +16,16 @@ Errors::
     ├── NonFiniteStateError       (FloatingPointError) a plant's state became NaN/Inf
     ├── PhysicsError              (RuntimeError)      the simulator failed; reset() first
     ├── UnknownPlantError         (KeyError)          no plant registered under that name
-    └── (DataError) ArtifactError                     a source artefact cannot be used
-        ├── ArtifactMissingError                      ... a file of it is missing
-        ├── ArtifactChecksumError                     ... a file was altered
-        └── ArtifactFormatError                       ... a file is unreadable or ill-shaped
+    └── FileError                 (DataError)         a file cannot be used (``path`` names it)
+        ├── ArtifactError                             a source artefact cannot be used
+        │   ├── ArtifactMissingError                  ... a file of it is missing
+        │   ├── ArtifactChecksumError                 ... a file was altered
+        │   └── ArtifactFormatError                   ... a file is unreadable or ill-shaped
+        └── ExportError                               an export folder cannot be used
+            ├── ExportMissingError                    ... a file it lists is missing
+            ├── ExportChecksumError                   ... a file's SHA-256 differs
+            ├── ExportFormatError                     ... unreadable, incomplete, ill-shaped
+            └── ExportVersionError                    ... another format or CasADi version
 
 Warnings::
 
@@ -27,7 +33,7 @@ Warnings::
     ├── JitterWarning             jitter was added to make a kernel matrix PD
     ├── FitWarning                a GP hyper-parameter fit did not report success
     ├── SearchWarning             a policy search did not report success
-    └── CompiledCodeWarning       the compiled pair-sum routine is unavailable (pure MX used)
+    └── CompiledCodeWarning       compiled code is unavailable (pure MX used instead)
 """
 
 from __future__ import annotations
@@ -43,6 +49,12 @@ __all__ = [
     "ArtifactMissingError",
     "CompiledCodeWarning",
     "DataError",
+    "ExportChecksumError",
+    "ExportError",
+    "ExportFormatError",
+    "ExportMissingError",
+    "ExportVersionError",
+    "FileError",
     "FitWarning",
     "JitterWarning",
     "NonFiniteStateError",
@@ -98,16 +110,26 @@ class UnknownPlantError(TkCasadiError, KeyError):
     """No plant is registered under that name."""
 
 
-class ArtifactError(DataError):
-    """A source artefact cannot be used; ``path`` is the offending file."""
+class FileError(DataError):
+    """A file cannot be used.
+
+    Attributes
+    ----------
+    path : pathlib.Path, the offending file
+    message : str, what is wrong with it
+    """
 
     def __init__(self, path, message: str) -> None:
         self.path = Path(path)
         self.message = message
         super().__init__(f"{self.path}: {message}")
 
-    def __reduce__(self):  # picklable across processes (the CLI runs in workers)
+    def __reduce__(self):  # picklable: errors cross process boundaries (CLI, studies)
         return type(self), (self.path, self.message)
+
+
+class ArtifactError(FileError):
+    """A source artefact (see :mod:`tk_casadi.transfer.artifact`) cannot be used."""
 
 
 class ArtifactMissingError(ArtifactError):
@@ -120,6 +142,28 @@ class ArtifactChecksumError(ArtifactError):
 
 class ArtifactFormatError(ArtifactError):
     """A file is unreadable, of another format or version, or holds ill-shaped arrays."""
+
+
+class ExportError(FileError):
+    """An export folder (see :mod:`tk_casadi.export`) cannot be used."""
+
+
+class ExportMissingError(ExportError):
+    """A file the export's manifest lists (or the manifest itself) does not exist."""
+
+
+class ExportChecksumError(ExportError):
+    """A file's SHA-256 differs from the manifest's record: altered, replaced or damaged."""
+
+
+class ExportFormatError(ExportError):
+    """A file is unreadable or incomplete, or a Function's signature differs from the
+    manifest's."""
+
+
+class ExportVersionError(ExportError):
+    """The export is of another format version, or was written by another CasADi version
+    than the running one (serialised Functions are tied to CasADi's version)."""
 
 
 class TkCasadiWarning(RuntimeWarning):
