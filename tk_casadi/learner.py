@@ -12,6 +12,7 @@ predicted return, data sizes, timings, the IPOPT status and the trajectory.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from collections.abc import Callable
@@ -20,7 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tk_casadi.errors import DataError, SearchWarning
-from tk_casadi.gp import GPFitOptions, GPModel, fit_gp
+from tk_casadi.gp import (
+    GPFitOptions,
+    GPModel,
+    SparseGPFitOptions,
+    SparseGPModel,
+    fit_gp,
+    fit_sparse_gp,
+)
 from tk_casadi.plant import Plant
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
@@ -83,7 +91,16 @@ class LearnerOptions:
     gp : GPFitOptions
     search : SearchOptions
     warm_start_hyperparameters : bool
-        Start each episode's GP fit from the previous episode's hyper-parameters.
+        Start each episode's GP fit from the previous episode's hyper-parameters (and a
+        sparse fit from the previous sparse model's inducing inputs).
+    max_full_points : int or None
+        Largest training set fitted with the full GP (PILCO: 300); larger ones get a FITC
+        sparse GP (:func:`tk_casadi.gp.fit_sparse_gp`). None: always the full GP.
+    n_inducing : int
+        Inducing inputs of the sparse GP (PILCO: 300), at most ``max_full_points``.
+    sparse_gp : SparseGPFitOptions
+        Settings of the sparse fit; its ``gp`` field is replaced by ``gp`` above, so that
+        penalties, bounds and the initial full-GP fit follow one setting.
     """
 
     episodes: int = 5
@@ -95,6 +112,9 @@ class LearnerOptions:
     gp: GPFitOptions = field(default_factory=GPFitOptions)
     search: SearchOptions = field(default_factory=SearchOptions)
     warm_start_hyperparameters: bool = True
+    max_full_points: int | None = 300
+    n_inducing: int = 300
+    sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -106,6 +126,13 @@ class LearnerOptions:
         f.instance("gp", GPFitOptions)
         f.instance("search", SearchOptions)
         f.boolean("warm_start_hyperparameters")
+        f.integer("max_full_points", minimum=1, optional=True)
+        f.integer("n_inducing", minimum=1)
+        f.instance("sparse_gp", SparseGPFitOptions)
+        f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
+                  f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
+                  "(a sparse GP needs fewer inducing inputs than training points)",
+                  field="n_inducing")
 
 
 @dataclass(frozen=True)
@@ -151,7 +178,7 @@ class LearningLog:
     records: list[EpisodeRecord]
     policy: Policy
     theta: np.ndarray
-    model: GPModel | None
+    model: GPModel | SparseGPModel | None
     spec: RolloutSpec
 
     @property
@@ -257,6 +284,18 @@ class Learner:
             return self.policy.action(theta, augmented_inputs(self.spec, x)[0])
         return act
 
+    def _fit(self, data: TrainingData, init, previous) -> GPModel | SparseGPModel:
+        """The full GP up to ``max_full_points`` training points, the sparse GP above."""
+        o = self.options
+        if o.max_full_points is None or len(data.inputs) <= o.max_full_points:
+            return fit_gp(data.inputs, data.targets, o.gp, init_log_hyp=init)
+        inducing = o.n_inducing
+        if (o.warm_start_hyperparameters and isinstance(previous, SparseGPModel)
+                and previous.n_inducing == o.n_inducing):
+            inducing = np.array(previous.inducing)
+        return fit_sparse_gp(data.inputs, data.targets, inducing,
+                             dataclasses.replace(o.sparse_gp, gp=o.gp), init_log_hyp=init)
+
     def _record(self, records, **kw) -> None:
         rec = EpisodeRecord(**kw)
         records.append(rec)
@@ -312,7 +351,7 @@ class Learner:
             if init is None and o.warm_start_hyperparameters:
                 init = log_hyp
             t0 = time.perf_counter()
-            model = fit_gp(data.inputs, data.targets, o.gp, init_log_hyp=init)
+            model = self._fit(data, init, model)
             log_hyp = model.log_hyp
             t_fit = time.perf_counter() - t0
             t0 = time.perf_counter()

@@ -9,6 +9,7 @@ function                      PILCO equivalent                returns
 ============================  =============================  ==========================
 :func:`gp_moments`            ``gp0`` (``model_uncertainty``) ``M`` (E), ``S`` (E, E),
                               / ``gp2`` (without)             ``V`` (D, E)
+:func:`fitc_moments`          ``gp1`` (FITC sparse GP)        as :func:`gp_moments`
 :func:`squash_moments`        ``gSat``                        ``M`` (F), ``S`` (F, F),
                                                               ``C`` (F, F)
 :func:`trig_moments`          ``gTrig``                       ``M`` (2A), ``V`` (2A, 2A),
@@ -39,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import DataError
+from tk_casadi.gp.fitc import FITC_RIDGE, sparse_posterior
 from tk_casadi.gp.kernel import se_ard
 from tk_casadi.gp.moment_matching import GP2_JITTER, gp_moments_graph, pair_weights
 from tk_casadi.gp.posterior import check_training_data, posterior
@@ -55,6 +57,7 @@ from tk_casadi.symbolic import (
 
 __all__ = [
     "GP2_JITTER",
+    "fitc_moments",
     "gp_moments",
     "gp_moments_graph",
     "pair_weights",
@@ -127,6 +130,59 @@ def gp_moments(inputs, targets, log_hyp, m, s, model_uncertainty: bool = True):
     mc = as_matrix("m", m, (D, 1))
     sc = as_covariance("s", s, D)
     M, S, V = gp_moments_graph(Xc, beta, iK, Hc, mc, sc, model_uncertainty)
+    return numpy_outputs(kind is None, M, S, V)
+
+
+def fitc_moments(inputs, targets, log_hyp, inducing, m, s, ridge: float = FITC_RIDGE):
+    """Predictive moments of E FITC sparse GPs at an uncertain input ``N(m, s)`` (PILCO ``gp1``).
+
+    The inducing inputs are shared by all outputs; ``K_mm`` gets a ridge of 1e-6; the
+    covariance holds the latent functions' uncertainty and no observation noise. The FITC
+    weights and ``K_mm^-1 - Q^-1`` come from Cholesky factors
+    (:func:`tk_casadi.gp.fitc.sparse_posterior`) and enter the moment matching of the full
+    GP (:func:`~tk_casadi.gp.moment_matching.gp_moments_graph`) in place of the training
+    inputs, ``beta`` and ``(K + sigma^2 I)^-1``.
+
+    Parameters
+    ----------
+    inputs : (n, D) training inputs
+    targets : (n, E) training targets
+    log_hyp : (D+2, E) rows ``log l_1..l_D, log alpha, log sigma_noise``
+    inducing : (M, D) inducing inputs, ``1 <= M <= n``
+    m : (D,) input mean (numbers, or an SX/MX symbol)
+    s : (D, D) input covariance (numbers, or an SX/MX symbol)
+    ridge : float, added to the diagonal of ``K_mm`` (PILCO: 1e-6)
+
+    Returns
+    -------
+    M : (E,), S : (E, E), V : (D, E) ``inv(s) cov[x, f(x)]``
+
+    NumPy arrays for numeric ``m`` and ``s``; CasADi expressions of their type otherwise.
+    The training data and inducing inputs must be numbers.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.linspace(-1, 1, 9)[:, None]; Y = np.sin(X)
+    >>> H = np.array([[0.0], [0.0], [-3.0]])
+    >>> M, S, V = fitc_moments(X, Y, H, X[::2], np.zeros(1), np.zeros((1, 1)))
+    >>> bool(abs(M[0]) < 1e-3 and S[0, 0] < 1e-2)
+    True
+    """
+    if any(is_symbolic(a) for a in (inputs, targets, log_hyp, inducing)):
+        raise TypeError("fitc_moments needs numeric training data and inducing inputs "
+                        "(only m and s may be symbolic)")
+    kind = symbolic_type(m, s)
+    X, Y, H = check_training_data(inputs, targets, log_hyp)
+    if H is None:
+        raise DataError("log_hyp is required")
+    post = sparse_posterior(X, Y, H, inducing, ridge)
+    D, E = X.shape[1], Y.shape[1]
+    iK = [ca.DM(post.iK[a]) for a in range(E)]
+    mc = as_matrix("m", m, (D, 1))
+    sc = as_covariance("s", s, D)
+    Z = np.asarray(inducing, dtype=float)
+    M, S, V = gp_moments_graph(ca.DM(Z), ca.DM(post.beta), iK, ca.DM(H), mc, sc, True)
     return numpy_outputs(kind is None, M, S, V)
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from tk_casadi.gp import GPModel, SparseGPModel
 from tk_casadi.gp.moment_matching import gp_moments_graph, pair_weights
 from tk_casadi.moments import saturating_cost_graph, trig_moments_graph
 from tk_casadi.pairsum import pair_sum
@@ -104,7 +105,8 @@ class DynamicsData:
 
     Attributes
     ----------
-    inputs : (n, d_z + F) training inputs ``[z[model_inputs], u]``
+    inputs : (n, d_z + F) training inputs ``[z[model_inputs], u]`` (for a sparse model the
+        M inducing inputs, and n reads M below)
     beta : (n, D) posterior weights, one column per state delta
     iK : (D, n, n) inverse kernel matrices (for the model-uncertainty term)
     log_hyp : (d_z + F + 2, D)
@@ -116,10 +118,16 @@ class DynamicsData:
     log_hyp: np.ndarray
 
     @classmethod
-    def from_model(cls, model) -> DynamicsData:
-        """From a ``tk_casadi.gp.GPModel`` (anything with inputs, log_hyp, posterior)."""
+    def from_model(cls, model: GPModel | SparseGPModel) -> DynamicsData:
+        """From a full or a sparse (FITC) GP model.
+
+        A :class:`~tk_casadi.gp.SparseGPModel` enters with its inducing inputs as
+        ``inputs``, its FITC weights as ``beta`` and ``K_mm^-1 - Q^-1`` as ``iK`` (PILCO
+        ``gp1``); the step graph and the compiled pair sum are the same.
+        """
         post = model.posterior
-        return cls(inputs=np.asarray(model.inputs), beta=post.beta, iK=post.iK,
+        centres = model.inducing if isinstance(model, SparseGPModel) else model.inputs
+        return cls(inputs=np.asarray(centres), beta=post.beta, iK=post.iK,
                    log_hyp=np.asarray(model.log_hyp))
 
 

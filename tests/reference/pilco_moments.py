@@ -84,11 +84,22 @@ def gp_moments_ref(X, Y, log_hyp, m, s, model_uncertainty=True):
     X = np.asarray(X, float)
     Y = np.asarray(Y, float).reshape(X.shape[0], -1)
     H = np.asarray(log_hyp, float).reshape(X.shape[1] + 2, -1)
+    _, iK, beta = gp_train_ref(X, Y, H)
+    return gp_moments_from_weights_ref(X, beta, iK, H, m, s, model_uncertainty)
+
+
+def gp_moments_from_weights_ref(X, beta, iK, log_hyp, m, s, model_uncertainty=True):
+    """:func:`gp_moments_ref` from given weights ``beta`` (n, E) and ``iK`` (E, n, n).
+
+    With the inducing inputs as ``X``, the FITC weights as ``beta`` and
+    ``K_mm^-1 - Q^-1`` as ``iK`` this is PILCO's ``gp1``.
+    """
+    X = np.asarray(X, float)
+    H = np.asarray(log_hyp, float).reshape(X.shape[1] + 2, -1)
     m = np.asarray(m, float).reshape(-1)
     s = np.asarray(s, float).reshape(m.size, m.size)
     n, D = X.shape
-    E = Y.shape[1]
-    _, iK, beta = gp_train_ref(X, Y, H)
+    E = H.shape[1]
     I = np.eye(D)
     nu = [X[i] - m for i in range(n)]
     lam = [np.diag(np.exp(2.0 * H[:D, a])) for a in range(E)]

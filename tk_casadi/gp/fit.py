@@ -70,7 +70,8 @@ from tk_casadi.gp.model import FitReport, GPModel
 from tk_casadi.gp.posterior import check_training_data
 from tk_casadi.validation import Fields
 
-__all__ = ["FitReport", "GPFitOptions", "fit_gp", "initial_log_hyp"]
+__all__ = ["FitReport", "GPFitOptions", "fit_gp", "hyp_bounds", "hyp_penalty", "initial_log_hyp",
+           "project_hyp"]
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,12 @@ def initial_log_hyp(inputs, targets) -> np.ndarray:
     return np.vstack([np.repeat(np.log(sx)[:, None], E, 1), np.log(sy), np.log(sy / 10.0)])
 
 
-def _penalty(h, log_std_x: np.ndarray, opts: GPFitOptions):
+def hyp_penalty(h, log_std_x: np.ndarray, opts: GPFitOptions):
+    """PILCO ``hypCurb``'s penalty of one output's log-hyper-parameters (a CasADi expression).
+
+    ``sum_d ((h_d - log std(x_d)) / log ls_max)^p + ((h_D - h_{D+1}) / log snr_max)^p``
+    for ``h`` a (D+2,) CasADi vector; also used by the sparse fit.
+    """
     D = log_std_x.size
     p = opts.penalty_power
     ls = ca.sum1(((h[:D] - ca.DM(log_std_x)) / np.log(opts.ls_max)) ** p)
@@ -157,7 +163,12 @@ def _penalty(h, log_std_x: np.ndarray, opts: GPFitOptions):
     return ls + snr
 
 
-def _bounds(log_std_x: np.ndarray, log_std_y: float, opts: GPFitOptions):
+def hyp_bounds(log_std_x: np.ndarray, log_std_y: float, opts: GPFitOptions):
+    """Box bounds ``(lbx, ubx)``, each (D+2,), on one output's log-hyper-parameters.
+
+    Length-scales within ``ls_max^2`` times the input std either way; ``alpha`` and
+    ``sigma_noise`` between ``noise_floor`` and ``1e4`` times the target std.
+    """
     span = 2.0 * np.log(opts.ls_max)
     lo_sig = np.log(opts.noise_floor) + log_std_y
     hi_sig = max(log_std_y + np.log(1e4), lo_sig + 1.0)
@@ -166,7 +177,8 @@ def _bounds(log_std_x: np.ndarray, log_std_y: float, opts: GPFitOptions):
     return lbx, ubx
 
 
-def _project(h0: np.ndarray, lbx, ubx, log_snr_max: float) -> np.ndarray:
+def project_hyp(h0: np.ndarray, lbx, ubx, log_snr_max: float) -> np.ndarray:
+    """``h0`` (D+2,) clipped to the bounds, with the noise raised to meet the SNR bound."""
     D = h0.size - 2
     h = np.clip(h0, lbx, ubx)
     if h[D] - h[D + 1] > log_snr_max:  # raise the noise to meet the SNR bound
@@ -251,17 +263,17 @@ def fit_gp(
     for a in range(E):
         lml_cb = LMLCallback(f"lml_{a}", Xf, Yf[:, a])
         h = ca.MX.sym("h", D + 2)
-        penalty = _penalty(h, log_std_x, opts)
+        penalty = hyp_penalty(h, log_std_x, opts)
         f_expr = -lml_cb(h) + penalty
         g_expr = h[D] - h[D + 1]
         solver = ca.nlpsol(f"gp_fit_{a}", "ipopt", {"x": h, "f": f_expr, "g": g_expr}, ipopt_opts)
         objective = ca.Function(f"gp_obj_{a}", [h], [f_expr])
-        lbx, ubx = _bounds(log_std_x, float(log_std_y[a]), opts)
+        lbx, ubx = hyp_bounds(log_std_x, float(log_std_y[a]), opts)
 
-        h_init = _project(H0[:, a], lbx, ubx, log_snr_max)
+        h_init = project_hyp(H0[:, a], lbx, ubx, log_snr_max)
         f_init = float(objective(h_init))
         starts = [h_init] + [
-            _project(h_init + opts.restart_scale * rng.standard_normal(D + 2), lbx, ubx,
+            project_hyp(h_init + opts.restart_scale * rng.standard_normal(D + 2), lbx, ubx,
                      log_snr_max)
             for _ in range(opts.restarts)
         ]
@@ -270,7 +282,7 @@ def fit_gp(
             sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=log_snr_max)
             st = solver.stats()
             # IPOPT may relax bounds by ~1e-8: project, so the bounds hold exactly
-            x = _project(np.array(sol["x"], dtype=float).reshape(-1), lbx, ubx, log_snr_max)
+            x = project_hyp(np.array(sol["x"], dtype=float).reshape(-1), lbx, ubx, log_snr_max)
             fx = float(objective(x))
             fx = fx if np.isfinite(fx) else np.inf
             if best is None or fx < best[0]:
