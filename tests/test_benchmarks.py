@@ -40,3 +40,13 @@ def test_bench_gp_small(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "GP benchmark: n = 100" in proc.stdout
     assert "time [ms]" in proc.stdout and "ratio" in proc.stdout
+
+
+def test_bench_sparse_quick(tmp_path):
+    proc = _run(["-m", "benchmarks.bench_sparse", "--quick"], tmp_path, 120)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "| model | n | M | fit s | err/std |" in out
+    assert "| FITC 15 | 150 | 15 |" in out and "| full 150 | 150 |" in out
+    assert "vs NumPy" in out and "FAILED" not in out
+    assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
