@@ -48,6 +48,7 @@ from tk_casadi.symbolic import (
     as_covariance,
     as_matrix,
     col_plus_row,
+    flush_tiny,
     is_symbolic,
     numeric_dm,
     numpy_outputs,
@@ -305,7 +306,7 @@ def saturating_cost_graph(m, s, z, W):
     ``W`` (D, D); returns the expected cost and its variance (CasADi scalars)."""
     D = m.shape[0]
     I = ca.DM.eye(D)
-    SW = ca.mtimes(s, W)
+    SW = ca.mtimes(flush_tiny(s), W)  # see symbolic.flush_tiny: MX solve/det and tiny entries
     dm = m - z
     # W (I + SW)^-1 = ((I + SW)^T \ W^T)^T
     iSpW = ca.solve((I + SW).T, W.T).T

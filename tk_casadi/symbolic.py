@@ -18,7 +18,9 @@ __all__ = [
     "SYMBOLIC",
     "as_covariance",
     "as_matrix",
+    "TINY",
     "col_plus_row",
+    "flush_tiny",
     "is_symbolic",
     "numeric_dm",
     "numpy_outputs",
@@ -114,3 +116,30 @@ def numpy_outputs(numeric: bool, *xs):
 def numpy_scalars(numeric: bool, *xs):
     """Python floats for numeric calls, the expressions unchanged otherwise."""
     return tuple(float(x) for x in xs) if numeric else xs
+
+
+#: Entries of a covariance below this magnitude are set to zero before CasADi's linear
+#: algebra sees them (see :func:`flush_tiny`); their squares, 1e-300, are still normal.
+TINY = 1e-150
+
+
+def flush_tiny(x, tiny: float = TINY):
+    """``x`` with the entries of magnitude below ``tiny`` set to exactly zero.
+
+    CasADi's default MX linear solver (and ``det``) returns NaN or inf when an entry's
+    square underflows: ``solve`` of ``[[1, 1e-160], [1e-160, 1]]`` is not finite in CasADi
+    3.8.2, while NumPy's is the identity. Such entries arise in practice, e.g. the
+    covariance between the sine of an angle with variance 900 and another state is
+    ``~exp(-450) = 1e-196``; a quadcopter rollout turned NaN that way. The mask has zero
+    derivative, so gradients of the flushed entries are zero (they were ~1e-150 at most).
+
+    Parameters
+    ----------
+    x : DM, SX or MX matrix
+    tiny : float
+
+    Returns
+    -------
+    matrix of the same type and shape
+    """
+    return x * (ca.fabs(x) >= tiny)

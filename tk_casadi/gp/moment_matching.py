@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.gp.kernel import log_se_ard_scaled
-from tk_casadi.symbolic import is_symbolic
+from tk_casadi.symbolic import flush_tiny, is_symbolic
 
 __all__ = ["GP2_JITTER", "gp_moments_graph", "pair_weights"]
 
@@ -82,6 +82,7 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
     n, D = X.shape
     E = beta.shape[1]
     eye = ca.DM.eye(D)
+    s = flush_tiny(s)  # CasADi's MX solve/det fail on entries whose squares underflow
     inp = X - ca.repmat(m.T, n, 1)  # centred inputs, n x D
     ones = ca.DM.ones(n, 1)
 
