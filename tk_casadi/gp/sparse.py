@@ -632,8 +632,8 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
             "ipopt.sb": "yes",
             "ipopt.hessian_approximation": "limited-memory",
             "ipopt.limited_memory_max_history": 20,
-            # measured on FITC fits (n = 800, D = 6, M = 60): the same objective for 60%
-            # of the LML evaluations (1.06 instead of 2.6-3.3 per iteration)
+            # measured on a FITC fit (n = 800, D = 6, M = 60): after 150 iterations
+            # -1760.7 instead of -1765.0 for 160 instead of 495 LML values
             "ipopt.limited_memory_initialization": "scalar2",
             "ipopt.max_soc": 0,
             # The first L-BFGS step is -grad / init_val on IPOPT's scaled problem (largest
