@@ -306,13 +306,15 @@ def saturating_cost_graph(m, s, z, W):
     ``W`` (D, D); returns the expected cost and its variance (CasADi scalars)."""
     D = m.shape[0]
     I = ca.DM.eye(D)
-    SW = ca.mtimes(flush_tiny(s), W)  # see symbolic.flush_tiny: MX solve/det and tiny entries
+    SW = ca.mtimes(s, W)
+    A1 = flush_tiny(I + SW)  # see symbolic.flush_tiny: CasADi's QR and tiny entries
+    A2 = flush_tiny(I + 2 * SW)
     dm = m - z
     # W (I + SW)^-1 = ((I + SW)^T \ W^T)^T
-    iSpW = ca.solve((I + SW).T, W.T).T
-    expected_r = ca.exp(-ca.bilin(iSpW, dm, dm) / 2) / ca.sqrt(ca.det(I + SW))
-    i2SpW = ca.solve((I + 2 * SW).T, W.T).T
-    r2 = ca.exp(-ca.bilin(i2SpW, dm, dm)) / ca.sqrt(ca.det(I + 2 * SW))
+    iSpW = ca.solve(A1.T, W.T).T
+    expected_r = ca.exp(-ca.bilin(iSpW, dm, dm) / 2) / ca.sqrt(ca.det(A1))
+    i2SpW = ca.solve(A2.T, W.T).T
+    r2 = ca.exp(-ca.bilin(i2SpW, dm, dm)) / ca.sqrt(ca.det(A2))
     var = r2 - expected_r**2
     var = ca.if_else(var < 1e-12, 0, var)  # as lossSat does, for numerical reasons
     return 1 - expected_r, var

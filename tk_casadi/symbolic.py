@@ -118,20 +118,24 @@ def numpy_scalars(numeric: bool, *xs):
     return tuple(float(x) for x in xs) if numeric else xs
 
 
-#: Entries of a covariance below this magnitude are set to zero before CasADi's linear
-#: algebra sees them (see :func:`flush_tiny`); their squares, 1e-300, are still normal.
-TINY = 1e-150
+#: Entries below this magnitude are set to zero by :func:`flush_tiny` (for matrices of
+#: the form ``I + PSD``, i.e. 1e-20 relative to a diagonal of at least 1).
+TINY = 1e-20
 
 
 def flush_tiny(x, tiny: float = TINY):
     """``x`` with the entries of magnitude below ``tiny`` set to exactly zero.
 
-    CasADi's default MX linear solver (and ``det``) returns NaN or inf when an entry's
-    square underflows: ``solve`` of ``[[1, 1e-160], [1e-160, 1]]`` is not finite in CasADi
-    3.8.2, while NumPy's is the identity. Such entries arise in practice, e.g. the
-    covariance between the sine of an angle with variance 900 and another state is
-    ``~exp(-450) = 1e-196``; a quadcopter rollout turned NaN that way. The mask has zero
-    derivative, so gradients of the flushed entries are zero (they were ~1e-150 at most).
+    For the ``I + PSD`` matrices that moment matching hands to ``solve`` and ``det``.
+    CasADi's QR (``casadi_house``, behind MX ``solve`` and ``det`` in CasADi 3.8.2) divides
+    by the squared norm of the entries below the diagonal; when that norm is nonzero but
+    below ~1e-308 the reflector becomes infinite and the result NaN: ``solve`` of
+    ``[[1, 1e-160], [1e-160, 1]]`` is not finite, and an 18 x 18 reward matrix with
+    condition number 3e3 and entries down to 5e-82 gave ``det = inf`` (products of tiny
+    entries land in that band during the factorisation). Such entries come from the sine
+    of an angle with a large variance (covariances ``~exp(-var/2)``); quadcopter rollouts
+    turned NaN that way. Entries below 1e-20, against a diagonal of at least 1, change
+    nothing in double precision; the mask has zero derivative.
 
     Parameters
     ----------

@@ -2,12 +2,14 @@
 
 CasADi 3.8.2's default MX ``solve`` and ``det`` return NaN/inf for
 ``[[1, 1e-160], [1e-160, 1]]``. Such entries come from the sine of an angle with a large
-variance (``exp(-var/2)``); a quadcopter rollout became NaN at its 16th step that way. The
-moment-matching graphs set entries below 1e-150 to zero first; these tests fail (NaN)
-without that.
+variance (``exp(-var/2)``); quadcopter rollouts became NaN that way (value and gradient).
+The moment-matching graphs set entries below 1e-20 of the ``I + PSD`` matrices they
+factorise to zero first; these tests fail (NaN) without that.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -21,12 +23,12 @@ S_TINY = np.array([[1.0, 1e-160], [1e-160, 1.0]])
 
 
 def test_flush_tiny_zeroes_only_entries_below_the_threshold():
-    x = ca.DM([[1e-160, -1e-151, 2.0], [TINY, -TINY / 2, 0.0]])
+    x = ca.DM([[1e-160, -1e-21, 2.0], [TINY, -TINY / 2, 0.0]])
     y = np.array(flush_tiny(x))
     assert np.array_equal(y, [[0.0, 0.0, 2.0], [TINY, 0.0, 0.0]])
     sx = ca.SX.sym("x", 2)
     f = ca.Function("f", [sx], [flush_tiny(sx), ca.jacobian(flush_tiny(sx), sx)])
-    val, jac = f([1e-200, 3.0])
+    val, jac = f([1e-30, 3.0])
     assert np.array_equal(np.array(val).ravel(), [0.0, 3.0])
     assert np.array_equal(np.array(jac), [[0.0, 0.0], [0.0, 1.0]])
 
@@ -62,3 +64,31 @@ def test_sparse_model_moments_function_with_tiny_entries():
     model = SparseGPModel.from_data(X, Y, H, X[:5])
     M, S, V = model.moments_function()(np.zeros(2), S_TINY)
     assert np.all(np.isfinite(np.array(S))) and np.all(np.isfinite(np.array(V)))
+
+
+def test_reward_and_its_gradient_stay_finite_in_the_recorded_quadcopter_step():
+    """The augmented state distribution of the quadcopter rollout step whose reward
+    gradient was NaN: entries of ~5e-82 between the yaw sin/cos and the position; none is
+    in the underflow band itself, but products of them are during CasADi's QR (MX ``det``
+    of ``I + s W`` returned inf against NumPy's 11.59)."""
+    data = np.loadtxt(Path(__file__).with_name("data") / "quadcopter_tiny_entries.txt")
+    m_num, s_num = data[0], data[1:]
+    D = m_num.size
+    W = np.zeros((D, D))
+    W[:3, :3] = np.eye(3) / 0.25**2  # the aircraft reward: position, width 0.25 m
+    target = np.zeros(D)
+    target[:3] = [-1.0, -1.0, 1.5]
+    m, s = ca.MX.sym("m", D), ca.MX.sym("s", D, D)
+    L, _ = saturating_cost_moments(m, s, target, W)
+    f = ca.Function("f", [m, s], [L, ca.gradient(L, ca.vertcat(m, ca.vec(s)))])
+    clean = np.where(np.abs(s_num) < 1e-20, 0.0, s_num)
+    for a, b in zip(f(m_num, s_num), f(m_num, clean), strict=True):
+        a, b = np.array(a), np.array(b)
+        assert np.all(np.isfinite(a))
+        assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+    # the closed form in NumPy (the numeric entry point would use DM det, which expands
+    # an 18 x 18 determinant by minors)
+    A = np.eye(D) + s_num @ W
+    dm = m_num - target
+    r = np.exp(-0.5 * dm @ W @ np.linalg.solve(A, dm)) / np.sqrt(np.linalg.det(A))
+    assert float(f(m_num, s_num)[0]) == pytest.approx(1.0 - r, rel=1e-12, abs=1e-15)

@@ -82,7 +82,6 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
     n, D = X.shape
     E = beta.shape[1]
     eye = ca.DM.eye(D)
-    s = flush_tiny(s)  # CasADi's MX solve/det fail on entries whose squares underflow
     inp = X - ca.repmat(m.T, n, 1)  # centred inputs, n x D
     ones = ca.DM.ones(n, 1)
 
@@ -91,7 +90,8 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
         iL = ca.diag(ca.exp(-log_hyp[:D, a]))
         sf2 = ca.exp(2 * log_hyp[D, a])
         scaled = ca.mtimes(inp, iL)
-        B = ca.mtimes(ca.mtimes(iL, s), iL) + eye
+        # flush_tiny: CasADi's QR (MX solve and det) fails on tiny sub-diagonal entries
+        B = flush_tiny(ca.mtimes(ca.mtimes(iL, s), iL) + eye)
         t = ca.transpose(ca.solve(B, scaled.T))  # scaled B^-1 (B symmetric)
         lb = ca.exp(-0.5 * ca.sum2(scaled * t)) * beta[:, a]
         c = sf2 / ca.sqrt(ca.det(B))
@@ -107,7 +107,7 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
         ia = ca.mtimes(inp, ca.diag(iell2[a]))
         for b in range(a + 1):
             ib = ca.mtimes(inp, ca.diag(iell2[b]))
-            R = ca.mtimes(s, ca.diag(iell2[a] + iell2[b])) + eye
+            R = flush_tiny(ca.mtimes(s, ca.diag(iell2[a] + iell2[b])) + eye)
             tR = 1.0 / ca.sqrt(ca.det(R))
             Qm = ca.solve(R, s) / 2
             aQ = ca.mtimes(ia, Qm)
