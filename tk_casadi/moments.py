@@ -71,6 +71,21 @@ __all__ = [
 ]
 
 
+def _through_mx(build, *args):
+    """``build(*args)`` evaluated as an MX Function when every argument is a DM.
+
+    DM arithmetic computes ``det`` by expansion in minors (8 s at 9 x 9, growing
+    factorially), while an MX graph evaluates it by a QR factorisation; so numeric calls
+    build the graph on MX symbols of the arguments' shapes and evaluate it once. Symbolic
+    arguments are passed straight through.
+    """
+    if any(is_symbolic(a) for a in args):
+        return build(*args)
+    syms = [ca.MX.sym(f"a{i}", *a.shape) for i, a in enumerate(args)]
+    f = ca.Function("numeric_moments", syms, list(build(*syms)))
+    return tuple(f(*args))
+
+
 def gp_moments(inputs, targets, log_hyp, m, s, model_uncertainty: bool = True):
     """Predictive moments of E independent SE-ARD GPs at an uncertain input ``N(m, s)``.
 
@@ -130,7 +145,12 @@ def gp_moments(inputs, targets, log_hyp, m, s, model_uncertainty: bool = True):
         beta = ca.horzcat(*beta_cols)
     mc = as_matrix("m", m, (D, 1))
     sc = as_covariance("s", s, D)
-    M, S, V = gp_moments_graph(Xc, beta, iK, Hc, mc, sc, model_uncertainty)
+    if data_symbolic:
+        M, S, V = gp_moments_graph(Xc, beta, iK, Hc, mc, sc, model_uncertainty)
+    else:
+        M, S, V = _through_mx(
+            lambda mm, ss: gp_moments_graph(Xc, beta, iK, Hc, mm, ss, model_uncertainty),
+            mc, sc)
     return numpy_outputs(kind is None, M, S, V)
 
 
@@ -183,7 +203,9 @@ def fitc_moments(inputs, targets, log_hyp, inducing, m, s, ridge: float = FITC_R
     mc = as_matrix("m", m, (D, 1))
     sc = as_covariance("s", s, D)
     Z = np.asarray(inducing, dtype=float)
-    M, S, V = gp_moments_graph(ca.DM(Z), ca.DM(post.beta), iK, ca.DM(H), mc, sc, True)
+    M, S, V = _through_mx(
+        lambda mm, ss: gp_moments_graph(ca.DM(Z), ca.DM(post.beta), iK, ca.DM(H), mm, ss, True),
+        mc, sc)
     return numpy_outputs(kind is None, M, S, V)
 
 
@@ -335,7 +357,8 @@ def saturating_cost_moments(m, s, target, W):
     """
     kind = symbolic_type(m, s, target, W)
     D = int(np.prod(m.shape)) if hasattr(m, "shape") else len(m)
-    L, S = saturating_cost_graph(
+    L, S = _through_mx(
+        saturating_cost_graph,
         as_matrix("m", m, (D, 1)), as_covariance("s", s, D),
         as_matrix("target", target, (D, 1)), as_covariance("W", W, D),
     )

@@ -86,9 +86,27 @@ def test_reward_and_its_gradient_stay_finite_in_the_recorded_quadcopter_step():
         a, b = np.array(a), np.array(b)
         assert np.all(np.isfinite(a))
         assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
-    # the closed form in NumPy (the numeric entry point would use DM det, which expands
-    # an 18 x 18 determinant by minors)
+    # the closed form in NumPy, and the numeric entry point (evaluated through MX: DM's
+    # det expands an 18 x 18 determinant by minors and would not finish)
     A = np.eye(D) + s_num @ W
     dm = m_num - target
     r = np.exp(-0.5 * dm @ W @ np.linalg.solve(A, dm)) / np.sqrt(np.linalg.det(A))
     assert float(f(m_num, s_num)[0]) == pytest.approx(1.0 - r, rel=1e-12, abs=1e-15)
+    assert saturating_cost_moments(m_num, s_num, target, W)[0] == pytest.approx(
+        1.0 - r, rel=1e-12, abs=1e-15)
+
+
+def test_numeric_gp_and_fitc_moments_at_the_helicopter_input_size():
+    """D = 19 numeric calls finish quickly (DM det would take hours) and agree with MX."""
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(30, 19))
+    Y = np.sin(X[:, :2])
+    H = np.vstack([np.full((19, 2), 1.5), np.zeros((1, 2)), np.full((1, 2), -2.0)])
+    m_num, s_num = np.zeros(19), 0.05 * np.eye(19)
+    m, s = ca.MX.sym("m", 19), ca.MX.sym("s", 19, 19)
+    for fn in (lambda a, b: gp_moments(X, Y, H, a, b),
+               lambda a, b: fitc_moments(X, Y, H, X[:10], a, b)):
+        got = fn(m_num, s_num)
+        ref = ca.Function("ref", [m, s], list(fn(m, s)))(m_num, s_num)
+        for g, r in zip(got, ref, strict=True):
+            assert np.allclose(g, np.array(r).reshape(g.shape), rtol=1e-12, atol=1e-15)
