@@ -105,3 +105,29 @@ def test_prototype_error_cartpole_runs_for_one_seed():
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("| prototypes ") == 6 and "| source rows as they are" in res.stdout
+
+
+def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(tmp_path):
+    out = tmp_path / "quad"
+    cmd = [sys.executable, str(ROOT / "studies" / "quadcopter_pilco.py"), "--quick",
+           "--out", str(out)]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable")
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    done = Path(str(out) + "_quick")
+    result = json.loads((done / "seed_0.json").read_text())
+    assert len(result["rewards"]) == 3 and result["final_model"] == "sparse"
+    assert [e["n_real"] for e in result["episodes"]] == [0, 6, 12]
+    import numpy as np
+
+    src = np.load(done / "seed_0_source.npz")
+    assert src["inducing"].shape == (5, src["inputs"].shape[1])
+    assert src["inputs"].shape[0] == 18 and src["theta"].ndim == 1
+    assert "autopilot reference reward" in proc.stdout and "| seed |" in proc.stdout
+    from tk_casadi.transfer import load_source
+
+    art = load_source(done / "seed_0_source")  # the artefact a transfer run reads
+    assert art.plant_name == "quadcopter" and art.m == 18
+    assert result["config"]["seed"] == 0 and len(result["config_hash"]) == 64
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "seed 0: done earlier" in again.stdout

@@ -18,7 +18,9 @@ __all__ = [
     "SYMBOLIC",
     "as_covariance",
     "as_matrix",
+    "TINY",
     "col_plus_row",
+    "flush_tiny",
     "is_symbolic",
     "numeric_dm",
     "numpy_outputs",
@@ -114,3 +116,34 @@ def numpy_outputs(numeric: bool, *xs):
 def numpy_scalars(numeric: bool, *xs):
     """Python floats for numeric calls, the expressions unchanged otherwise."""
     return tuple(float(x) for x in xs) if numeric else xs
+
+
+#: Entries below this magnitude are set to zero by :func:`flush_tiny` (for matrices of
+#: the form ``I + PSD``, i.e. 1e-20 relative to a diagonal of at least 1).
+TINY = 1e-20
+
+
+def flush_tiny(x, tiny: float = TINY):
+    """``x`` with the entries of magnitude below ``tiny`` set to exactly zero.
+
+    For the ``I + PSD`` matrices that moment matching hands to ``solve`` and ``det``.
+    CasADi's QR (``casadi_house``, behind MX ``solve`` and ``det`` in CasADi 3.8.2) divides
+    by the squared norm of the entries below the diagonal; when that norm is nonzero but
+    below ~1e-308 the reflector becomes infinite and the result NaN: ``solve`` of
+    ``[[1, 1e-160], [1e-160, 1]]`` is not finite, and an 18 x 18 reward matrix with
+    condition number 3e3 and entries down to 5e-82 gave ``det = inf`` (products of tiny
+    entries land in that band during the factorisation). Such entries come from the sine
+    of an angle with a large variance (covariances ``~exp(-var/2)``); quadcopter rollouts
+    turned NaN that way. Entries below 1e-20, against a diagonal of at least 1, change
+    nothing in double precision; the mask has zero derivative.
+
+    Parameters
+    ----------
+    x : DM, SX or MX matrix
+    tiny : float
+
+    Returns
+    -------
+    matrix of the same type and shape
+    """
+    return x * (ca.fabs(x) >= tiny)

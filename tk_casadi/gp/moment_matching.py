@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.gp.kernel import log_se_ard_scaled
-from tk_casadi.symbolic import is_symbolic
+from tk_casadi.symbolic import flush_tiny, is_symbolic
 
 __all__ = ["GP2_JITTER", "gp_moments_graph", "pair_weights"]
 
@@ -90,7 +90,8 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
         iL = ca.diag(ca.exp(-log_hyp[:D, a]))
         sf2 = ca.exp(2 * log_hyp[D, a])
         scaled = ca.mtimes(inp, iL)
-        B = ca.mtimes(ca.mtimes(iL, s), iL) + eye
+        # flush_tiny: CasADi's QR (MX solve and det) fails on tiny sub-diagonal entries
+        B = flush_tiny(ca.mtimes(ca.mtimes(iL, s), iL) + eye)
         t = ca.transpose(ca.solve(B, scaled.T))  # scaled B^-1 (B symmetric)
         lb = ca.exp(-0.5 * ca.sum2(scaled * t)) * beta[:, a]
         c = sf2 / ca.sqrt(ca.det(B))
@@ -106,7 +107,7 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
         ia = ca.mtimes(inp, ca.diag(iell2[a]))
         for b in range(a + 1):
             ib = ca.mtimes(inp, ca.diag(iell2[b]))
-            R = ca.mtimes(s, ca.diag(iell2[a] + iell2[b])) + eye
+            R = flush_tiny(ca.mtimes(s, ca.diag(iell2[a] + iell2[b])) + eye)
             tR = 1.0 / ca.sqrt(ca.det(R))
             Qm = ca.solve(R, s) / 2
             aQ = ca.mtimes(ia, Qm)

@@ -34,6 +34,8 @@ import io
 import json
 import os
 import tempfile
+import types
+import typing
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,11 +50,9 @@ from tk_casadi.errors import (
     DataError,
     OptionTypeError,
 )
-from tk_casadi.gp import GPFitOptions
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
 from tk_casadi.results import versions
-from tk_casadi.search import SearchOptions
 
 __all__ = [
     "ArtifactChecksumError",
@@ -154,11 +154,38 @@ class SourceArtifact:
 
 
 def learner_options_from_dict(d: dict) -> LearnerOptions:
-    """Rebuild :class:`LearnerOptions` from ``dataclasses.asdict`` output (JSON)."""
-    d = dict(d)
-    gp = GPFitOptions(**d.pop("gp", {}))
-    search = SearchOptions(**d.pop("search", {}))
-    return LearnerOptions(gp=gp, search=search, **d)
+    """Rebuild :class:`LearnerOptions` from ``dataclasses.asdict`` output (JSON).
+
+    Nested options (``gp``, ``sparse_gp``, ``search``) are rebuilt by their declared
+    dataclass types and JSON lists become tuples where a tuple is declared; a field the
+    file lacks (an artefact written before the field existed) takes its default.
+    """
+    return _dataclass_from_dict(LearnerOptions, d)
+
+
+def _dataclass_from_dict(cls, d: dict):
+    if not isinstance(d, dict):
+        raise ArtifactFormatError("manifest.json", f"{cls.__name__} must be stored as an "
+                                                   f"object, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ArtifactFormatError("manifest.json", f"unknown {cls.__name__} fields "
+                                                   f"{unknown}")
+    kwargs = {}
+    for name, value in d.items():
+        kind = hints.get(name)
+        options = typing.get_args(kind) if typing.get_origin(kind) in (
+            typing.Union, types.UnionType) else (kind,)
+        nested = next((k for k in options if dataclasses.is_dataclass(k)), None)
+        if nested is not None and isinstance(value, dict):
+            value = _dataclass_from_dict(nested, value)
+        elif isinstance(value, list) and any(
+                k is tuple or typing.get_origin(k) is tuple for k in options):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
 
 
 def _policy_fields(policy: Policy) -> tuple[str, int | None]:
