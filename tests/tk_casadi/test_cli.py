@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from tk_casadi.cli import main
 
@@ -39,3 +40,129 @@ def test_learn_writes_log_and_plot(tmp_path, capsys):
 def test_learn_rejects_unknown_parameter(capsys):
     assert main(["learn", "--plant", "cartpole_symbolic", "--param", "pole_colour=3"]) == 2
     assert "unknown parameter" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- issue 8, items 6, 8, 9
+def _strict(path):
+    """Parse a JSON file, refusing NaN/Infinity literals (as strict parsers do)."""
+    def reject(token):
+        raise ValueError(f"bare {token} in {path}")
+    return json.loads(Path(path).read_text(), parse_constant=reject)
+
+
+TINY_LEARN = ["learn", "--plant", "cartpole_symbolic", "--episodes", "1", "--basis", "3",
+              "--horizon", "5", "--max-iter", "2"]
+
+
+def test_param_values_are_parsed_by_the_declared_type(tmp_path):
+    out = tmp_path / "run.json"
+    assert main([*TINY_LEARN, "--param", "episode_steps=6", "--param", "pole_mass=1",
+                 "--out", str(out)]) == 0
+    log = _strict(out)
+    assert log["overrides"] == {"episode_steps": 6, "pole_mass": 1.0}
+    assert isinstance(log["overrides"]["episode_steps"], int)
+    assert all(e["steps"] == 6 for e in log["episodes"]) if "steps" in log["episodes"][0] \
+        else True
+
+
+def test_parse_params_types_and_messages():
+    import pytest
+
+    from tk_casadi.cli.common import parse_params
+    from tk_casadi.errors import OptionError
+
+    assert parse_params(["substeps=3", "dt=0.05"], "cartpole") == {"substeps": 3, "dt": 0.05}
+    assert type(parse_params(["dt=1"], "cartpole")["dt"]) is float
+    for bad, name in (("episode_steps=2.5", "episode_steps"), ("pole_mass=heavy", "pole_mass"),
+                      ("substeps=", "substeps")):
+        with pytest.raises(OptionError, match=f"--param {name}: expected a"):
+            parse_params([bad], "cartpole")
+    with pytest.raises(OptionError, match="NAME=VALUE"):
+        parse_params(["pole_mass"], "cartpole")
+
+
+def test_bad_param_value_is_one_line_naming_the_parameter(capsys):
+    assert main([*TINY_LEARN, "--param", "episode_steps=2.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--param episode_steps" in err and len(err.strip().splitlines()) == 1
+
+
+def test_unwritable_out_is_refused_before_the_first_episode(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    for flag in ("--out", "--plot"):
+        rc = main([*TINY_LEARN, flag, str(blocker / "sub" / "run.x")])
+        cap = capsys.readouterr()
+        assert rc == 2 and "cannot be written" in cap.err and "nothing was run" in cap.err
+        assert "episode" not in cap.out  # refused before any work
+    assert main([*TINY_LEARN, "--out", str(tmp_path)]) == 2  # a folder, not a file
+    assert "is a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]  # no probe left
+
+
+def test_a_failed_write_after_the_run_goes_to_a_fallback_file(tmp_path, capsys,
+                                                            monkeypatch):
+    """The disk fills up after the run: the results go to the temporary folder, and the
+    message says where (nothing computed is lost)."""
+    import errno
+
+    import tk_casadi.results as results
+
+    target = tmp_path / "run.json"
+    real = results.write_json_atomic
+
+    def full_disk(path, payload):
+        if Path(path) == target:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, payload)
+
+    monkeypatch.setattr(results, "write_json_atomic", full_disk)
+    assert main([*TINY_LEARN, "--out", str(target)]) == 0
+    cap = capsys.readouterr()
+    assert not target.exists() and "No space left on device" in cap.err
+    fallback = Path(cap.err.split("wrote it to ")[1].split(" instead")[0])
+    try:
+        assert [e["kind"] for e in _strict(fallback)["episodes"]] == ["random", "policy"]
+    finally:
+        fallback.unlink()
+
+
+def test_library_errors_are_one_line_and_bugs_keep_their_traceback(monkeypatch, capsys):
+    import pytest
+
+    import tk_casadi.cli.export as cli_export
+    from tk_casadi.errors import NotPositiveDefiniteError
+
+    def lib_error(args):
+        raise NotPositiveDefiniteError("kernel matrix of output 2 is not positive definite")
+
+    monkeypatch.setattr(cli_export, "_cmd_export", lib_error)
+    assert main(["export", "whatever.json", "--out", "x"]) == 2
+    assert "not positive definite" in capsys.readouterr().err
+
+    def floating(args):
+        raise FloatingPointError("overflow in exp")
+
+    monkeypatch.setattr(cli_export, "_cmd_export", floating)
+    assert main(["export", "whatever.json", "--out", "x"]) == 2
+
+    def bug(args):
+        raise KeyError("a_typo")
+
+    monkeypatch.setattr(cli_export, "_cmd_export", bug)
+    with pytest.raises(KeyError):
+        main(["export", "whatever.json", "--out", "x"])
+
+
+def test_transfer_outputs_are_strict_json(tmp_path):
+    """The first target episode has no predicted return: it is stored as null."""
+    src = tmp_path / "src"
+    assert main(["source", "--plant", "cartpole_symbolic", "--episodes", "1", "--basis", "3",
+                 "--max-iter", "2", "--horizon", "5", "--episode-steps", "5",
+                 "--out", str(src)]) == 0
+    out = tmp_path / "run.json"
+    assert main(["transfer", "--source", str(src), "--plant", "cartpole_symbolic",
+                 "--param", "pole_mass=1.0", "--episodes", "1", "--max-iter", "2",
+                 "--out", str(out)]) == 0
+    run = _strict(out)
+    assert run["episodes"][0]["predicted_return"] is None

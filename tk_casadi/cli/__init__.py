@@ -94,14 +94,13 @@ def _cmd_demo(args) -> int:
 
 def _cmd_learn(args) -> int:
     import models
+    from tk_casadi.cli.common import check_writable, parse_params
     from tk_casadi.gp import GPFitOptions
     from tk_casadi.learner import Learner, LearnerOptions
     from tk_casadi.search import SearchOptions
 
-    overrides = {}
-    for item in args.param or []:
-        key, _, val = item.partition("=")
-        overrides[key] = float(val)
+    overrides = parse_params(args.param, args.plant)
+    check_writable(args.out, args.plot, args.video)
     plant = models.load(args.plant, **overrides)
     opts = LearnerOptions(episodes=args.episodes, n_basis=args.basis, horizon=args.horizon,
                           gp=GPFitOptions(), search=SearchOptions(max_iter=args.max_iter,
@@ -153,11 +152,17 @@ def main(argv: list[str] | None = None) -> int:
                 **add_commands(sub), **cli_export.add_commands(sub)}
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl" if getattr(args, "video", None) else "disable")
+    from tk_casadi.cli.common import REPORTED_ERRORS
+
     try:
         return handlers[args.command](args)
-    except (ValueError, TypeError, KeyError) as exc:
-        print(f"tk-casadi: error: {exc}", file=sys.stderr)
+    except REPORTED_ERRORS as exc:  # the library's own errors; bugs keep their traceback
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"tk-casadi: error: {text}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("tk-casadi: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

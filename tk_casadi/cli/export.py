@@ -22,6 +22,7 @@ __all__ = ["add_commands", "write_learn_outputs"]
 
 def write_learn_outputs(args, plant, options, overrides: dict, log) -> None:
     """Write ``learn``'s ``--out``, ``--plot`` and ``--video`` files (those given)."""
+    from tk_casadi.cli.common import save_output
     from tk_casadi.export import run_record
     from tk_casadi.results import write_json_atomic
 
@@ -31,22 +32,25 @@ def write_learn_outputs(args, plant, options, overrides: dict, log) -> None:
                    "theta": log.theta.tolist()}
         if log.model is not None:
             payload.update(run_record(log, plant))
-        write_json_atomic(Path(args.out), payload)
-        print(f"wrote {args.out}")
+        path = save_output(lambda p: write_json_atomic(p, payload), args.out, "result file")
+        print(f"wrote {path}")
     if args.plot:
         import matplotlib
 
         matplotlib.use("Agg")
         from tk_casadi.viz import plot_learning
 
-        plot_learning(log, args.plot, state_names=plant.state_names, dt=plant.dt,
-                      title=f"PILCO on {args.plant}")
-        print(f"wrote {args.plot}")
+        path = save_output(lambda p: plot_learning(log, p, state_names=plant.state_names,
+                                                   dt=plant.dt,
+                                                   title=f"PILCO on {args.plant}"),
+                           args.plot, "plot")
+        print(f"wrote {path}")
     if getattr(args, "video", None):
         from tk_casadi.viz import render_episode
 
-        render_episode(plant, log.records[-1].states, args.video)
-        print(f"wrote {args.video} (episode {log.records[-1].episode})")
+        path = save_output(lambda p: render_episode(plant, log.records[-1].states, p),
+                           args.video, "video")
+        print(f"wrote {path} (episode {log.records[-1].episode})")
 
 
 def _bundle(run: Path):

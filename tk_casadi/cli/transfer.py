@@ -23,8 +23,9 @@ import os
 import time
 from pathlib import Path
 
-__all__ = ["DEMO_ALGORITHM", "add_commands", "parse_params", "progress_printer",
-           "run_in_processes"]
+from tk_casadi.cli.common import check_writable, parse_params, save_output
+
+__all__ = ["DEMO_ALGORITHM", "add_commands", "progress_printer", "run_in_processes"]
 
 #: Trapper Keeper row the demo runs beside PILCO (see docs/transfer.md for the measurement
 #: behind the choice)
@@ -32,17 +33,6 @@ DEMO_ALGORITHM = "tk_simple_residual"
 DEMO_EPISODES = 4
 DEMO_MAX_ITER = 60
 DEMO_SEED = 1
-
-
-def parse_params(items) -> dict:
-    """``["pole_mass=1.0", ...]`` -> ``{"pole_mass": 1.0}`` (ValueError on a bad item)."""
-    overrides = {}
-    for item in items or []:
-        key, sep, val = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--param needs NAME=VALUE, got {item!r}")
-        overrides[key] = float(val)
-    return overrides
 
 
 def progress_printer(label: str):
@@ -93,7 +83,9 @@ def _one_source(job: dict) -> dict:
 
 
 def _cmd_source(args) -> int:
-    job = {"plant": args.plant, "params": parse_params(args.param), "seed": args.seed,
+    check_writable(Path(args.out) / "manifest.json")
+    job = {"plant": args.plant, "params": parse_params(args.param, args.plant),
+           "seed": args.seed,
            "out": args.out,
            "options": {"episodes": args.episodes, "random_episodes": args.random_episodes,
                        "n_basis": args.basis, "max_iter": args.max_iter,
@@ -134,7 +126,9 @@ def _cmd_transfer(args) -> int:
     from tk_casadi.transfer.report import plot_curves, write_json
     from tk_casadi.transfer.runner import TransferRun
 
-    job = {"source": args.source, "plant": args.plant, "params": parse_params(args.param),
+    params = parse_params(args.param, args.plant)
+    check_writable(args.out, args.plot)
+    job = {"source": args.source, "plant": args.plant, "params": params,
            "algorithm": args.algorithm, "episodes": args.episodes, "seed": args.seed,
            "max_iter": args.max_iter, "horizon": args.horizon,
            "episode_steps": args.episode_steps}
@@ -143,12 +137,13 @@ def _cmd_transfer(args) -> int:
     print(f"{args.algorithm}: R {R:.1f}  P {P:.2f}  T {'NC' if T is None else T}  "
           f"(rewards {', '.join(f'{r:.1f}' for r in run.rewards)})")
     if args.out:
-        write_json(Path(args.out), run.to_dict())
-        print(f"wrote {args.out}")
+        path = save_output(lambda p: write_json(p, run.to_dict()), args.out, "result file")
+        print(f"wrote {path}")
     if args.plot:
-        plot_curves([run], args.plot, title=f"{args.algorithm} on {args.plant} "
-                                            f"{parse_params(args.param)}")
-        print(f"wrote {args.plot}")
+        path = save_output(lambda p: plot_curves([run], p, title=f"{args.algorithm} on "
+                                                 f"{args.plant} {params}"),
+                           args.plot, "plot")
+        print(f"wrote {path}")
     return 0
 
 
@@ -158,6 +153,7 @@ def _cmd_demo(args) -> int:
     from tk_casadi.transfer.report import plot_curves, rpt_table, write_json
     from tk_casadi.transfer.runner import TransferRun
 
+    check_writable(args.plot, args.out)
     src_dir = Path(args.source) if args.source else shipped_source()
     source = load_source(src_dir)
     mass = float(source.plant_params.get("pole_mass", 0.5))
@@ -183,12 +179,14 @@ def _cmd_demo(args) -> int:
     print("\nR: summed reward over the target episodes; P: mean of the last three; T: first "
           "episode reaching 95 % of P (NC: not converged, see docs/transfer.md).")
     if args.plot:
-        plot_curves(runs, args.plot, title=f"cart-pole, pole {mass:g} kg -> "
-                                           f"{params['pole_mass']:g} kg")
-        print(f"wrote {args.plot}")
+        path = save_output(lambda p: plot_curves(runs, p, title=f"cart-pole, pole {mass:g} "
+                                                 f"kg -> {params['pole_mass']:g} kg"),
+                           args.plot, "plot")
+        print(f"wrote {path}")
     if args.out:
-        write_json(Path(args.out), [r.to_dict() for r in runs])
-        print(f"wrote {args.out}")
+        path = save_output(lambda p: write_json(p, [r.to_dict() for r in runs]), args.out,
+                           "result file")
+        print(f"wrote {path}")
     return 0
 
 

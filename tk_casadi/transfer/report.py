@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
+from tk_casadi.results import write_json_atomic
 from tk_casadi.transfer.algorithms import ALGORITHMS
 from tk_casadi.transfer.runner import TransferRun
 
@@ -17,13 +14,9 @@ __all__ = ["mean_std", "plot_curves", "rpt_table", "write_json"]
 
 
 def write_json(path, payload) -> None:
-    """Write JSON atomically (a temporary file renamed into place)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2, default=float)
-    os.replace(tmp, path)
+    """Write strict JSON atomically (NaN as null; fsync, then rename): see
+    :func:`tk_casadi.results.write_json_atomic`."""
+    write_json_atomic(path, payload)
 
 
 def mean_std(values: Sequence[float | None]) -> str:

@@ -1,0 +1,152 @@
+"""What every ``tk-casadi`` command shares: typed ``--param`` values, output paths checked
+before the work starts, a fallback when an output cannot be written after it, and the
+one-line error report.
+
+* :func:`parse_params` reads ``NAME=VALUE`` by the type the plant's parameter dataclass
+  declares (``episode_steps=5`` is an int, ``pole_mass=1`` a float), and names the
+  parameter in every error.
+* :func:`check_writable` is called before the first episode: a run of minutes must not be
+  lost because ``--out`` points into a missing or read-only folder.
+* :func:`save_output` writes one output; if that fails after all (disk full, folder
+  removed meanwhile) it writes the same content to a fallback file in the temporary folder
+  and says where, so that nothing computed is lost.
+* :data:`REPORTED_ERRORS` are the errors :func:`tk_casadi.cli.main` reports in one line
+  with a non-zero exit: the library's own (:class:`~tk_casadi.errors.TkCasadiError`),
+  floating-point and linear-algebra failures of a run, and operating-system errors on
+  files. Everything else (a ``KeyError``, ``TypeError`` ...) is a bug and keeps its
+  traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import typing
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+
+from tk_casadi.errors import FileError, OptionError, TkCasadiError
+
+__all__ = ["REPORTED_ERRORS", "OutputPathError", "check_writable", "parse_params",
+           "save_output"]
+
+#: errors reported as ``tk-casadi: error: ...`` (exit status 1) instead of a traceback
+REPORTED_ERRORS: tuple[type[BaseException], ...] = (
+    TkCasadiError, FloatingPointError, np.linalg.LinAlgError, OSError)
+
+
+class OutputPathError(FileError):
+    """An output file of a command cannot be written (checked before the run)."""
+
+
+def _convert(name: str, kind, text: str):
+    """``text`` as a value of the declared type ``kind`` (OptionError naming ``name``)."""
+    origin = typing.get_origin(kind)
+    try:
+        if kind is bool:
+            low = text.strip().lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError("not a boolean")
+        if kind is int:
+            return int(text)  # "5" -> 5; "5.0" and "2.5" are refused
+        if kind is float:
+            return float(text)
+        if kind is str:
+            return text
+        if origin in (tuple, list) or kind in (tuple, list):
+            value = json.loads(text)
+            if not isinstance(value, list):
+                raise ValueError("expected a JSON list, e.g. [1, 2]")
+            return tuple(value) if (origin or kind) is tuple else value
+        return json.loads(text)
+    except ValueError as exc:
+        tname = getattr(kind, "__name__", str(kind))
+        raise OptionError(f"--param {name}: expected a {tname}, got {text!r}") from exc
+
+
+def parse_params(items: Iterable[str] | None, plant: str) -> dict:
+    """``["pole_mass=1.0", "episode_steps=5"]`` -> ``{"pole_mass": 1.0, "episode_steps": 5}``.
+
+    Each value is parsed by the type the plant's parameter dataclass declares for it.
+
+    Parameters
+    ----------
+    items : the ``--param`` strings (None: no overrides)
+    plant : registered plant name, whose parameter dataclass gives names and types
+
+    Raises
+    ------
+    OptionError
+        For an item without ``=``, an unknown parameter name (the known ones listed), or
+        a value that is not of the declared type; the message names the parameter.
+    UnknownPlantError
+        For an unknown plant.
+    """
+    import models
+
+    params_type = type(models.default_params(plant))
+    hints = typing.get_type_hints(params_type)
+    fields = {f.name: hints.get(f.name, float) for f in dataclasses.fields(params_type)}
+    overrides: dict = {}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise OptionError(f"--param needs NAME=VALUE, got {item!r}")
+        if key not in fields:
+            raise OptionError(f"--param {key}: unknown parameter of {plant}; it has "
+                              f"{', '.join(sorted(fields))}")
+        overrides[key] = _convert(key, fields[key], val)
+    return overrides
+
+
+def check_writable(*paths: str | os.PathLike | None) -> None:
+    """Raise :class:`OutputPathError` unless every given output path can be written.
+
+    The parent folder is created if missing (as the writers would) and a probe file is
+    created and removed in it; an existing directory at the path itself is refused. None
+    entries (an output not asked for) are skipped.
+    """
+    for p in paths:
+        if p is None:
+            continue
+        path = Path(p)
+        if path.is_dir():
+            raise OutputPathError(path, "is a folder; give a file name")
+        parent = path.parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".probe")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as exc:
+            raise OutputPathError(path, f"cannot be written ({exc.strerror or exc}); "
+                                        f"nothing was run") from exc
+
+
+def save_output(write: Callable[[Path], object], path: str | os.PathLike,
+                what: str = "output") -> Path:
+    """``write(path)``; on an ``OSError`` write to a fallback file instead and say where.
+
+    The fallback is ``<temporary folder>/tk-casadi-<pid>-<name>``; the message goes to
+    stderr and names both paths. Returns the path written. If the fallback fails too the
+    second ``OSError`` propagates (and is reported by the CLI in one line).
+    """
+    path = Path(path)
+    try:
+        write(path)
+        return path
+    except OSError as exc:
+        fallback = Path(tempfile.gettempdir()) / f"tk-casadi-{os.getpid()}-{path.name}"
+        write(fallback)
+        print(f"tk-casadi: could not write the {what} to {path} ({exc.strerror or exc}); "
+              f"wrote it to {fallback} instead", file=sys.stderr)
+        return fallback
