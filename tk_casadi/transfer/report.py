@@ -92,6 +92,9 @@ def plot_curves(runs: Sequence[TransferRun], path, title: str = "") -> None:
         ax.plot(x, Y.mean(0), "o-", label=label)
         if len(rs) > 1:
             ax.fill_between(x, Y.mean(0) - Y.std(0), Y.mean(0) + Y.std(0), alpha=0.2)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("target episode (1 = first)")
     ax.set_ylabel("episode reward")
     if title:
