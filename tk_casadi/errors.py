@@ -21,11 +21,12 @@ Errors::
         │   ├── ArtifactMissingError                  ... a file of it is missing
         │   ├── ArtifactChecksumError                 ... a file was altered
         │   └── ArtifactFormatError                   ... a file is unreadable or ill-shaped
-        └── ExportError                               an export folder cannot be used
-            ├── ExportMissingError                    ... a file it lists is missing
-            ├── ExportChecksumError                   ... a file's SHA-256 differs
-            ├── ExportFormatError                     ... unreadable, incomplete, ill-shaped
-            └── ExportVersionError                    ... another format or CasADi version
+        ├── ExportError                               an export folder cannot be used
+        │   ├── ExportMissingError                    ... a file it lists is missing
+        │   ├── ExportChecksumError                   ... a file's SHA-256 differs
+        │   ├── ExportFormatError                     ... unreadable, incomplete, ill-shaped
+        │   └── ExportVersionError                    ... another format or CasADi version
+        └── StudyFolderError                          a study folder holds another study
 
 Warnings::
 
@@ -64,6 +65,7 @@ __all__ = [
     "PhysicsError",
     "PlantInputError",
     "SearchWarning",
+    "StudyFolderError",
     "TkCasadiError",
     "TkCasadiWarning",
     "UnknownPlantError",
@@ -164,6 +166,11 @@ class ExportFormatError(ExportError):
 class ExportVersionError(ExportError):
     """The export is of another format version, or was written by another CasADi version
     than the running one (serialised Functions are tied to CasADi's version)."""
+
+
+class StudyFolderError(FileError):
+    """A study folder was made by another study configuration (see
+    :mod:`tk_casadi.study`); ``path`` is its ``study.json``."""
 
 
 class TkCasadiWarning(RuntimeWarning):

@@ -1,5 +1,5 @@
 """Command-line interface: ``tk-casadi plants | demo | source | transfer | learn | export |
-gp-demo``.
+study | gp-demo``.
 
 * ``plants`` lists the registered plants and their parameters.
 * ``demo`` is the main job, the Trapper Keeper transfer demo (cart-pole pole 0.5 kg ->
@@ -11,6 +11,8 @@ gp-demo``.
   state through the model by exact moment matching against a Monte-Carlo simulation.
 * ``export`` writes a run's GP model and policy as CasADi files or C code
   (:mod:`tk_casadi.cli.export`, which also writes ``learn``'s files, plots and videos).
+* ``study`` runs one of the paper's studies, resumable, on local processes or a Dask
+  cluster (:mod:`tk_casadi.cli.study`).
 """
 
 from __future__ import annotations
@@ -147,10 +149,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="render the last episode to FILE (.gif, or .mp4 with ffmpeg); needs "
                         "MUJOCO_GL=egl or osmesa (set to egl if unset)")
     from tk_casadi.cli import export as cli_export
+    from tk_casadi.cli import study as cli_study
     from tk_casadi.cli.transfer import add_commands
 
     handlers = {"plants": _cmd_plants, "gp-demo": _cmd_demo, "learn": _cmd_learn,
-                **add_commands(sub), **cli_export.add_commands(sub)}
+                **add_commands(sub), **cli_export.add_commands(sub),
+                **cli_study.add_commands(sub)}
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl" if getattr(args, "video", None) else "disable")
     try:

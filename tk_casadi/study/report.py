@@ -1,0 +1,370 @@
+"""A study's outputs: tables in the paper's layout, learning curves and ``report.md``.
+
+* ``table.md``: R, P and T per algorithm (rows) and target (column groups), mean ± std
+  over the seeds (std with ddof 0), the best of each column in bold: the highest mean R
+  and P, the lowest mean T among the cells where every seed converged;
+* ``table.csv``: the same layout with numbers (``<target>_R_mean``, ``_R_std``, ...,
+  ``_T_nc`` the number of seeds that did not converge, ``_seeds``);
+* ``runs.csv``: one row per run (R, P, T, wall time, the rewards);
+* ``curves.png``: per target, the mean reward per episode of each algorithm (top) and its
+  standard deviation over the seeds (bottom), like the paper's Figures 2-4;
+* ``report.md``: every setting, our table, the paper's, both side by side per target, the
+  curves and the wall times.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tk_casadi.results import versions
+from tk_casadi.study.progress import format_seconds
+from tk_casadi.transfer.algorithms import ALGORITHMS
+
+__all__ = ["Cell", "best_cells", "markdown_table", "paper_table", "read_table_csv",
+           "side_by_side", "summarise", "write_outputs"]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """Mean, standard deviation (ddof 0) and count of one measure over seeds.
+
+    ``nc`` counts the seeds without a value (T not converged).
+    """
+
+    mean: float | None
+    std: float | None
+    n: int
+    nc: int = 0
+
+    @classmethod
+    def of(cls, values) -> Cell:
+        nums = [float(v) for v in values if v is not None]
+        nc = len(values) - len(nums)
+        if not nums:
+            return cls(None, None, 0, nc)
+        return cls(float(np.mean(nums)), float(np.std(nums)), len(nums), nc)
+
+    def text(self, digits: int = 2) -> str:
+        if self.mean is None:
+            return "NC" if self.nc else "-"
+        if self.n == 1:
+            body = (f"{self.mean:.0f}" if digits < 2 and float(self.mean).is_integer()
+                    else f"{self.mean:.{digits}f}")
+        else:
+            body = f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+        return body + (f" ({self.nc} NC)" if self.nc else "")
+
+
+def summarise(result) -> dict:
+    """``{(target, algorithm): {"R": Cell, "P": Cell, "T": Cell, "seeds": n}}`` of the
+    runs on disk."""
+    out = {}
+    for t in result.config.targets:
+        for a in result.config.algorithms:
+            runs = [result.runs[(t.name, a, s)] for s in result.config.seeds
+                    if (t.name, a, s) in result.runs]
+            if not runs:
+                continue
+            out[(t.name, a)] = {"R": Cell.of([r.rpt.R for r in runs]),
+                                "P": Cell.of([r.rpt.P for r in runs]),
+                                "T": Cell.of([r.rpt.T for r in runs]), "seeds": len(runs)}
+    return out
+
+
+def best_cells(stats: dict, targets, algorithms) -> set:
+    """``{(target, algorithm, measure)}`` of the best cells (see the module docstring)."""
+    best = set()
+    for t in targets:
+        for m, pick in (("R", max), ("P", max), ("T", min)):
+            cand = {a: stats[(t, a)][m] for a in algorithms if (t, a) in stats}
+            cand = {a: c for a, c in cand.items() if c.mean is not None
+                    and (m != "T" or c.nc == 0)}
+            if not cand:
+                continue
+            v = pick(c.mean for c in cand.values())
+            best |= {(t, a, m) for a, c in cand.items() if c.mean == v}
+    return best
+
+
+def _label(name: str) -> str:
+    return ALGORITHMS[name].label if name in ALGORITHMS else name
+
+
+def _reference_label(config) -> str:
+    return "LQR autopilot (reference)" if config.reference == "autopilot" else "reference"
+
+
+def markdown_table(result, stats: dict | None = None) -> str:
+    """Our R, P, T in the paper's layout (Markdown)."""
+    cfg = result.config
+    stats = summarise(result) if stats is None else stats
+    best = best_cells(stats, [t.name for t in cfg.targets], cfg.algorithms)
+    head = "| Algorithm | " + " | ".join(f"{t.label} {m}" for t in cfg.targets
+                                         for m in "RPT") + " |"
+    lines = [head, "| --- |" + " --- |" * (3 * len(cfg.targets))]
+    if cfg.reference and result.reference:
+        cells = []
+        for t in cfg.targets:
+            ref = result.reference.get(t.name)
+            cells += ["-", Cell.of(ref).text() if ref else "-", "-"]
+        lines.append(f"| {_reference_label(cfg)} | " + " | ".join(cells) + " |")
+    for a in cfg.algorithms:
+        cells = []
+        for t in cfg.targets:
+            s = stats.get((t.name, a))
+            for m, digits in (("R", 2), ("P", 2), ("T", 1)):
+                text = "-" if s is None else s[m].text(digits)
+                cells.append(f"**{text}**" if (t.name, a, m) in best else text)
+        lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def paper_table(config) -> str:
+    """The paper's numbers for this study's targets and algorithms, as printed."""
+    if not config.paper:
+        return ""
+    head = "| Algorithm | " + " | ".join(f"{t.label} {m}" for t in config.targets
+                                         for m in "RPT") + " |"
+    lines = [head, "| --- |" + " --- |" * (3 * len(config.targets))]
+    rows = (["reference"] if config.reference else []) + list(config.algorithms)
+    for a in rows:
+        cells = []
+        for t in config.targets:
+            cells += list(config.paper.get(t.name, {}).get(a, ("-", "-", "-")))
+        label = _reference_label(config) if a == "reference" else _label(a)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def side_by_side(result, stats: dict, target) -> str:
+    """Ours beside the paper's for one target."""
+    cfg = result.config
+    paper = cfg.paper.get(target.name, {})
+    lines = ["| Algorithm | seeds | R | paper R | P | paper P | T | paper T |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    if cfg.reference:
+        ref = result.reference.get(target.name)
+        pr = paper.get("reference", ("-", "-", "-"))
+        lines.append(f"| {_reference_label(cfg)} | {len(ref) if ref else 0} | - | {pr[0]} | "
+                     f"{Cell.of(ref).text() if ref else '-'} | {pr[1]} | - | {pr[2]} |")
+    for a in cfg.algorithms:
+        s = stats.get((target.name, a))
+        pr = paper.get(a, ("-", "-", "-"))
+        if s is None:
+            lines.append(f"| {_label(a)} | 0 | - | {pr[0]} | - | {pr[1]} | - | {pr[2]} |")
+            continue
+        lines.append(f"| {_label(a)} | {s['seeds']} | {s['R'].text()} | {pr[0]} | "
+                     f"{s['P'].text()} | {pr[1]} | {s['T'].text(1)} | {pr[2]} |")
+    return "\n".join(lines)
+
+
+def _csv_text(rows: list[list]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(rows)
+    return buf.getvalue()
+
+
+def table_csv(result, stats: dict) -> str:
+    cfg = result.config
+    head = ["algorithm", "label"]
+    for t in cfg.targets:
+        head += [f"{t.name}_{m}_{k}" for m in "RPT" for k in ("mean", "std")]
+        head += [f"{t.name}_T_nc", f"{t.name}_seeds"]
+    rows = [head]
+    for a in cfg.algorithms:
+        row = [a, _label(a)]
+        for t in cfg.targets:
+            s = stats.get((t.name, a))
+            for m in "RPT":
+                c = None if s is None else s[m]
+                row += ["" if c is None or c.mean is None else repr(c.mean),
+                        "" if c is None or c.std is None else repr(c.std)]
+            row += [0 if s is None else s["T"].nc, 0 if s is None else s["seeds"]]
+        rows.append(row)
+    return _csv_text(rows)
+
+
+def runs_csv(result) -> str:
+    rows = [["target", "algorithm", "seed", "R", "P", "T", "wall_seconds", "rewards"]]
+    for (t, a, s), run in sorted(result.runs.items(), key=lambda kv: (
+            [x.name for x in result.config.targets].index(kv[0][0]),
+            list(result.config.algorithms).index(kv[0][1]), kv[0][2])):
+        R, P, T = run.rpt
+        rows.append([t, a, s, repr(R), repr(P), "" if T is None else T,
+                     f"{run.wall_seconds:.3f}", " ".join(repr(r) for r in run.rewards)])
+    return _csv_text(rows)
+
+
+def plot_curves(result, path) -> None:
+    """Mean (top) and std (bottom) of the reward per target episode, one column per target."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = result.config
+    n = len(cfg.targets)
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 5.6), squeeze=False,
+                             sharex="col", gridspec_kw={"height_ratios": [2, 1]})
+    for j, t in enumerate(cfg.targets):
+        top, bottom = axes[0, j], axes[1, j]
+        for a in cfg.algorithms:
+            runs = [result.runs[(t.name, a, s)] for s in cfg.seeds
+                    if (t.name, a, s) in result.runs]
+            if not runs:
+                continue
+            k = min(len(r.rewards) for r in runs)
+            Y = np.array([r.rewards[:k] for r in runs])
+            x = np.arange(1, k + 1)
+            line, = top.plot(x, Y.mean(0), "o-", ms=3, label=_label(a))
+            bottom.plot(x, Y.std(0), "o-", ms=3, color=line.get_color())
+        ref = result.reference.get(t.name)
+        if ref:
+            top.axhline(float(np.mean(ref)), color="k", ls="--", lw=1,
+                        label=_reference_label(cfg))
+        top.set_title(f"{cfg.name}: {t.label}")
+        top.set_ylabel("mean episode reward")
+        bottom.set_ylabel("std over seeds")
+        bottom.set_xlabel("target episode")
+        bottom.xaxis.get_major_locator().set_params(integer=True)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+def _settings(result, opts) -> list[str]:
+    cfg = result.config
+    src = result.source_info
+    lines = [f"- source plant: `{cfg.plant}`"]
+    if type(cfg.source).__name__ == "StoredSource":
+        what = (f"the artefact shipped as `{cfg.source.shipped}`" if cfg.source.shipped
+                else f"the stored artefact `{cfg.source.path}`")
+        lines.append(f"- source: {what}")
+    else:
+        s = cfg.source
+        lines.append(f"- source: learned first by PILCO from scratch (seed {s.seed}, "
+                     f"{s.random_episodes} random + {s.episodes} controlled episodes, "
+                     f"{s.n_basis} RBFs, {s.max_iter} IPOPT iterations per search, horizon "
+                     f"{s.horizon or 'the episode'}, parameters {s.params or 'the defaults'});"
+                     " cached in `source/`")
+    if src:
+        lines.append(f"- source rows used m = {src['m']} (of {src['rows_available']}); source "
+                     "rewards per episode: "
+                     + ", ".join(f"{r:.1f}" for r in src["episode_rewards"]))
+        lines.append(f"- source artefact manifest SHA-256 `{src['manifest_sha256'][:16]}...`")
+    lines.append("- targets: " + "; ".join(
+        f"{t.label} = `{t.plant}` {t.params or '(default parameters)'}" for t in cfg.targets))
+    lines.append("- algorithms: " + ", ".join(f"{_label(a)} (`{a}`)" for a in cfg.algorithms))
+    lines.append(f"- seeds: {list(cfg.seeds)} (each seeds the target's initial states, the "
+                 "random actions and the filters' draws)")
+    lines.append(f"- target episodes: {cfg.episodes + 1} (the first runs the source policy, "
+                 f"or random actions for PILCO, then {cfg.episodes} learned ones)")
+    lines.append(f"- budgets: {opts.search.max_iter} IPOPT iterations per policy search (no "
+                 f"wall-clock stop), planning horizon {opts.horizon or 'the episode'}, "
+                 + (f"{opts.episode_steps} steps per episode" if opts.episode_steps
+                    else "the plant's episode length") + ", policy "
+                 f"{opts.policy} with {opts.n_basis} basis functions, GP fit "
+                 f"{opts.gp.max_iter} iterations")
+    if cfg.reference:
+        lines.append(f"- reference row: {_reference_label(cfg)}, one episode per seed")
+    lines.append("- R = summed reward of the target episodes, P = mean of the last three, "
+                 "T = first episode reaching 95 % of P; NC when the last three are not "
+                 "within ±10 % of P or P <= 0 (tk_casadi.transfer.metrics); mean ± std over "
+                 "seeds with ddof 0, T over the converged seeds with the NC count")
+    lines.append("- best in bold: highest mean R and P, lowest mean T among the cells where "
+                 "every seed converged")
+    for note in cfg.notes:
+        lines.append(f"- {note}")
+    return lines
+
+
+def write_outputs(result, opts) -> dict:
+    """Write ``table.md``, ``table.csv``, ``runs.csv``, ``curves.png`` and ``report.md``
+    into the study folder; return their paths by name."""
+    out = Path(result.out)
+    cfg = result.config
+    stats = summarise(result)
+    files = {}
+    table = markdown_table(result, stats)
+    for name, text in (("table.md", table + "\n"), ("table.csv", table_csv(result, stats)),
+                       ("runs.csv", runs_csv(result))):
+        _write_text(out / name, text)
+        files[name.replace(".", "_")] = out / name
+    curves = None
+    if result.runs:
+        try:
+            plot_curves(result, out / "curves.png")
+            curves = out / "curves.png"
+            files["curves"] = curves
+        except ImportError:
+            curves = None
+    walls = [r.wall_seconds for r in result.runs.values()]
+    total = len(cfg.targets) * len(cfg.algorithms) * len(cfg.seeds)
+    v = versions()
+    lines = [f"# Study `{cfg.name}`", "",
+             f"Written {time.strftime('%Y-%m-%d %H:%M')} by tk_casadi {v['tk_casadi']} "
+             f"(CasADi {v['casadi']}, NumPy {v['numpy']}, SciPy {v['scipy']}, Python "
+             f"{v['python']}). {len(result.runs)} of {total} runs on disk.", ""]
+    if result.missing:
+        lines += [f"Missing runs ({len(result.missing)}): "
+                  + ", ".join(f"`{k}`" for k in result.missing[:40])
+                  + (" ..." if len(result.missing) > 40 else ""), ""]
+    if result.failed:
+        lines += ["Failed in the last session:", ""]
+        lines += [f"- `{k}`: {msg}" for k, msg in result.failed.items()] + [""]
+    lines += ["## Settings", ""] + _settings(result, opts) + [""]
+    lines += ["## Our results", "", table, ""]
+    if cfg.paper:
+        lines += [f"## The paper's numbers ({cfg.paper_table})", "", paper_table(cfg), ""]
+        lines += ["## Ours beside the paper's, per target", ""]
+        for t in cfg.targets:
+            lines += [f"### {t.label}", "", side_by_side(result, stats, t), ""]
+    if curves is not None:
+        lines += ["## Learning curves", "",
+                  "Mean reward per target episode (top) and its standard deviation over "
+                  "the seeds (bottom), one column per target.", "", "![curves](curves.png)",
+                  ""]
+    if walls:
+        per_algo = []
+        for a in cfg.algorithms:
+            w = [r.wall_seconds for (t, al, s), r in result.runs.items() if al == a]
+            if w:
+                per_algo.append(f"{_label(a)} {format_seconds(float(np.mean(w)))}")
+        lines += ["## Wall time", "",
+                  f"Runs on disk: {format_seconds(sum(walls))} of run time in all (sum over "
+                  f"runs, each on one core), mean per run by algorithm: "
+                  + ", ".join(per_algo) + ".",
+                  f"This session: {len(result.computed)} computed, {len(result.reused)} "
+                  f"reused, {len(result.redone)} redone, in "
+                  f"{format_seconds(result.wall_seconds)} wall time.", ""]
+    _write_text(out / "report.md", "\n".join(lines))
+    files["report"] = out / "report.md"
+    return files
+
+
+def read_table_csv(path) -> list[dict]:
+    """``table.csv`` back as dicts of floats (empty cells None), for checks and plots."""
+    rows = []
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            rows.append({k: (v if k in ("algorithm", "label") else
+                             (None if v == "" else float(v))) for k, v in row.items()})
+    return rows
+
