@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tk_casadi.errors import DataError, OptionError, StudyFolderError
-from tk_casadi.results import config_hash, load_result, read_json, write_result
+from tk_casadi.results import config_hash, load_result, read_json, to_jsonable, write_result
 from tk_casadi.study.config import LearnedSource, StoredSource, StudyConfig, Target
 from tk_casadi.study.executors import DaskExecutor, LocalExecutor
 from tk_casadi.study.progress import Progress, format_seconds
@@ -137,6 +137,7 @@ def make_executor(workers: int | None = None, scheduler=None, log=print,
 
 # ---------------------------------------------------------------------- the folder
 def _differences(old: dict, new: dict) -> list[str]:
+    old, new = to_jsonable(old), to_jsonable(new)
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
