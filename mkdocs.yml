@@ -59,6 +59,7 @@ nav:
       - PILCO engine: pilco_engine.md
       - Aircraft models: aircraft_models.md
   - Studies:
+      - Running the paper's studies: studies.md
       - Cart-pole swing-up: cartpole_swingup.md
   - API reference:
       - Gaussian processes: api/gp.md

@@ -91,12 +91,35 @@ def test_transfer_cartpole_quick_runs_and_resumes(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert first.returncode == 0, first.stderr
     done = Path(str(out) + "_quick")
-    run = json.loads((done / "tk_simple_seed0.json").read_text())
-    assert len(run["rewards"]) == 2 and run["config"]["algorithm"] == "tk_simple"
+    run = json.loads((done / "runs" / "x2" / "tk_simple_seed0.json").read_text())
+    assert len(run["rewards"]) == 3 and run["config"]["algorithm"] == "tk_simple"
     assert (done / "curves.png").stat().st_size > 0
-    assert "| TK_simple | 1 |" in first.stdout
+    assert "| TK_simple |" in first.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    assert again.returncode == 0 and again.stdout.count("done earlier") == 3
+    assert again.returncode == 0 and "reusing 3 finished run(s)" in again.stdout
+
+
+@pytest.mark.parametrize("name", ["cartpole", "mountain_car", "helicopter"])
+def test_paper_study_quick_runs_and_reports(tmp_path, name):
+    """Every study of the paper at its --quick size: all runs, tables, curves, report."""
+    out = tmp_path / name
+    cmd = [sys.executable, str(ROOT / "studies" / f"{name}.py"), "--quick", "--out", str(out),
+           "--workers", "2"]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable", PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    runs = list((out / "runs").rglob("*_seed0.json"))
+    cfg = json.loads((out / "study.json").read_text())["config"]
+    assert len(runs) == len(cfg["targets"]) * len(cfg["algorithms"]) == len(
+        cfg["targets"]) * 8
+    for f in ("table.md", "table.csv", "runs.csv", "curves.png", "report.md"):
+        assert (out / f).stat().st_size > 0
+    report = (out / "report.md").read_text()
+    assert "## The paper's numbers" in report and "quick size" in report
+    if name == "helicopter":
+        assert (out / "reference" / "helicopter.json").exists() and "126.79" in report
+    if name != "cartpole":
+        assert (out / "source" / "manifest.json").exists() and (out / "source.json").exists()
 
 
 def test_prototype_error_cartpole_runs_for_one_seed():

@@ -92,7 +92,7 @@ def cartpole(quick: bool = False) -> StudyConfig:
                "horizon 40, 100 IPOPT iterations per search",
                "initial states drawn from the plant's initial distribution with each seed "
                "(the paper: 'randomly selected')"))
-    return _quick(cfg, m=60) if quick else cfg
+    return _quick(cfg, m=60, gp_max_iter=30) if quick else cfg
 
 
 def mountain_car(quick: bool = False) -> StudyConfig:
@@ -112,8 +112,8 @@ def mountain_car(quick: bool = False) -> StudyConfig:
     if quick:
         cfg = dataclasses.replace(cfg, source=LearnedSource(
             seed=0, random_episodes=1, episodes=1, n_basis=5, max_iter=3, horizon=10,
-            episode_steps=10))
-        return _quick(cfg, m=None)
+            episode_steps=10, gp_max_iter=30))
+        return _quick(cfg, m=None, gp_max_iter=30)
     return cfg
 
 
