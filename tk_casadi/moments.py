@@ -9,6 +9,7 @@ function                      PILCO equivalent                returns
 ============================  =============================  ==========================
 :func:`gp_moments`            ``gp0`` (``model_uncertainty``) ``M`` (E), ``S`` (E, E),
                               / ``gp2`` (without)             ``V`` (D, E)
+:func:`fitc_moments`          ``gp1`` (FITC sparse GP)        as :func:`gp_moments`
 :func:`squash_moments`        ``gSat``                        ``M`` (F), ``S`` (F, F),
                                                               ``C`` (F, F)
 :func:`trig_moments`          ``gTrig``                       ``M`` (2A), ``V`` (2A, 2A),
@@ -39,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import DataError
+from tk_casadi.gp.fitc import FITC_RIDGE, sparse_posterior
 from tk_casadi.gp.kernel import se_ard
 from tk_casadi.gp.moment_matching import GP2_JITTER, gp_moments_graph, pair_weights
 from tk_casadi.gp.posterior import check_training_data, posterior
@@ -46,6 +48,7 @@ from tk_casadi.symbolic import (
     as_covariance,
     as_matrix,
     col_plus_row,
+    flush_tiny,
     is_symbolic,
     numeric_dm,
     numpy_outputs,
@@ -55,6 +58,7 @@ from tk_casadi.symbolic import (
 
 __all__ = [
     "GP2_JITTER",
+    "fitc_moments",
     "gp_moments",
     "gp_moments_graph",
     "pair_weights",
@@ -65,6 +69,21 @@ __all__ = [
     "trig_moments",
     "trig_moments_graph",
 ]
+
+
+def _through_mx(build, *args):
+    """``build(*args)`` evaluated as an MX Function when every argument is a DM.
+
+    DM arithmetic computes ``det`` by expansion in minors (8 s at 9 x 9, growing
+    factorially), while an MX graph evaluates it by a QR factorisation; so numeric calls
+    build the graph on MX symbols of the arguments' shapes and evaluate it once. Symbolic
+    arguments are passed straight through.
+    """
+    if any(is_symbolic(a) for a in args):
+        return build(*args)
+    syms = [ca.MX.sym(f"a{i}", *a.shape) for i, a in enumerate(args)]
+    f = ca.Function("numeric_moments", syms, list(build(*syms)))
+    return tuple(f(*args))
 
 
 def gp_moments(inputs, targets, log_hyp, m, s, model_uncertainty: bool = True):
@@ -126,7 +145,67 @@ def gp_moments(inputs, targets, log_hyp, m, s, model_uncertainty: bool = True):
         beta = ca.horzcat(*beta_cols)
     mc = as_matrix("m", m, (D, 1))
     sc = as_covariance("s", s, D)
-    M, S, V = gp_moments_graph(Xc, beta, iK, Hc, mc, sc, model_uncertainty)
+    if data_symbolic:
+        M, S, V = gp_moments_graph(Xc, beta, iK, Hc, mc, sc, model_uncertainty)
+    else:
+        M, S, V = _through_mx(
+            lambda mm, ss: gp_moments_graph(Xc, beta, iK, Hc, mm, ss, model_uncertainty),
+            mc, sc)
+    return numpy_outputs(kind is None, M, S, V)
+
+
+def fitc_moments(inputs, targets, log_hyp, inducing, m, s, ridge: float = FITC_RIDGE):
+    """Predictive moments of E FITC sparse GPs at an uncertain input ``N(m, s)`` (PILCO ``gp1``).
+
+    The inducing inputs are shared by all outputs; ``K_mm`` gets a ridge of 1e-6; the
+    covariance holds the latent functions' uncertainty and no observation noise. The FITC
+    weights and ``K_mm^-1 - Q^-1`` come from Cholesky factors
+    (:func:`tk_casadi.gp.fitc.sparse_posterior`) and enter the moment matching of the full
+    GP (:func:`~tk_casadi.gp.moment_matching.gp_moments_graph`) in place of the training
+    inputs, ``beta`` and ``(K + sigma^2 I)^-1``.
+
+    Parameters
+    ----------
+    inputs : (n, D) training inputs
+    targets : (n, E) training targets
+    log_hyp : (D+2, E) rows ``log l_1..l_D, log alpha, log sigma_noise``
+    inducing : (M, D) inducing inputs, ``1 <= M <= n``
+    m : (D,) input mean (numbers, or an SX/MX symbol)
+    s : (D, D) input covariance (numbers, or an SX/MX symbol)
+    ridge : float, added to the diagonal of ``K_mm`` (PILCO: 1e-6)
+
+    Returns
+    -------
+    M : (E,), S : (E, E), V : (D, E) ``inv(s) cov[x, f(x)]``
+
+    NumPy arrays for numeric ``m`` and ``s``; CasADi expressions of their type otherwise.
+    The training data and inducing inputs must be numbers.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.linspace(-1, 1, 9)[:, None]; Y = np.sin(X)
+    >>> H = np.array([[0.0], [0.0], [-3.0]])
+    >>> M, S, V = fitc_moments(X, Y, H, X[::2], np.zeros(1), np.zeros((1, 1)))
+    >>> bool(abs(M[0]) < 1e-3 and S[0, 0] < 1e-2)
+    True
+    """
+    if any(is_symbolic(a) for a in (inputs, targets, log_hyp, inducing)):
+        raise TypeError("fitc_moments needs numeric training data and inducing inputs "
+                        "(only m and s may be symbolic)")
+    kind = symbolic_type(m, s)
+    X, Y, H = check_training_data(inputs, targets, log_hyp)
+    if H is None:
+        raise DataError("log_hyp is required")
+    post = sparse_posterior(X, Y, H, inducing, ridge)
+    D, E = X.shape[1], Y.shape[1]
+    iK = [ca.DM(post.iK[a]) for a in range(E)]
+    mc = as_matrix("m", m, (D, 1))
+    sc = as_covariance("s", s, D)
+    Z = np.asarray(inducing, dtype=float)
+    M, S, V = _through_mx(
+        lambda mm, ss: gp_moments_graph(ca.DM(Z), ca.DM(post.beta), iK, ca.DM(H), mm, ss, True),
+        mc, sc)
     return numpy_outputs(kind is None, M, S, V)
 
 
@@ -250,12 +329,14 @@ def saturating_cost_graph(m, s, z, W):
     D = m.shape[0]
     I = ca.DM.eye(D)
     SW = ca.mtimes(s, W)
+    A1 = flush_tiny(I + SW)  # see symbolic.flush_tiny: CasADi's QR and tiny entries
+    A2 = flush_tiny(I + 2 * SW)
     dm = m - z
     # W (I + SW)^-1 = ((I + SW)^T \ W^T)^T
-    iSpW = ca.solve((I + SW).T, W.T).T
-    expected_r = ca.exp(-ca.bilin(iSpW, dm, dm) / 2) / ca.sqrt(ca.det(I + SW))
-    i2SpW = ca.solve((I + 2 * SW).T, W.T).T
-    r2 = ca.exp(-ca.bilin(i2SpW, dm, dm)) / ca.sqrt(ca.det(I + 2 * SW))
+    iSpW = ca.solve(A1.T, W.T).T
+    expected_r = ca.exp(-ca.bilin(iSpW, dm, dm) / 2) / ca.sqrt(ca.det(A1))
+    i2SpW = ca.solve(A2.T, W.T).T
+    r2 = ca.exp(-ca.bilin(i2SpW, dm, dm)) / ca.sqrt(ca.det(A2))
     var = r2 - expected_r**2
     var = ca.if_else(var < 1e-12, 0, var)  # as lossSat does, for numerical reasons
     return 1 - expected_r, var
@@ -276,7 +357,8 @@ def saturating_cost_moments(m, s, target, W):
     """
     kind = symbolic_type(m, s, target, W)
     D = int(np.prod(m.shape)) if hasattr(m, "shape") else len(m)
-    L, S = saturating_cost_graph(
+    L, S = _through_mx(
+        saturating_cost_graph,
         as_matrix("m", m, (D, 1)), as_covariance("s", s, D),
         as_matrix("target", target, (D, 1)), as_covariance("W", W, D),
     )

@@ -132,3 +132,30 @@ def test_ill_shaped_arrays_and_other_formats_are_refused(saved, tiny_source):
     _rewrite_manifest(saved, lambda m: m.update({"format_version": 99}))
     with pytest.raises(ArtifactFormatError, match="format_version"):
         load_source(saved)
+
+
+def test_learner_options_round_trip_through_json_with_every_nested_option():
+    """Every nested options class (gp, sparse_gp, search) and tuple field comes back as
+    it was; an artefact written before a field existed gets the field's default."""
+    import dataclasses
+    import json
+
+    import pytest
+
+    from tk_casadi.errors import ArtifactFormatError
+    from tk_casadi.gp import GPFitOptions, SparseGPFitOptions
+    from tk_casadi.learner import LearnerOptions
+    from tk_casadi.search import SearchOptions
+    from tk_casadi.transfer.artifact import learner_options_from_dict
+
+    opts = LearnerOptions(episodes=3, horizon_schedule=(10, 20, 30), max_full_points=120,
+                          n_inducing=50, gp=GPFitOptions(max_iter=77),
+                          sparse_gp=SparseGPFitOptions(max_iter=9),
+                          search=SearchOptions(max_iter=11, random_starts=2))
+    stored = json.loads(json.dumps(dataclasses.asdict(opts)))
+    assert learner_options_from_dict(stored) == opts
+    old = {k: v for k, v in stored.items() if k not in ("sparse_gp",)}
+    back = learner_options_from_dict(old)
+    assert back.sparse_gp == LearnerOptions().sparse_gp and back.n_inducing == 50
+    with pytest.raises(ArtifactFormatError, match="unknown LearnerOptions fields"):
+        learner_options_from_dict({**stored, "colour": "red"})
