@@ -79,7 +79,7 @@ def _cmd_study(args) -> int:
 def main_for(name: str, argv: list[str] | None = None) -> int:
     """Entry point of ``studies/<name>.py``: ``tk-casadi study <name>`` with the same
     options."""
-    from tk_casadi.errors import TkCasadiError
+    from tk_casadi.cli.common import REPORTED_ERRORS
 
     p = argparse.ArgumentParser(prog=f"studies/{name}.py",
                                 description=f"the {name} study (tk-casadi study {name})")
@@ -88,8 +88,8 @@ def main_for(name: str, argv: list[str] | None = None) -> int:
     args.name = name
     try:
         return _cmd_study(args)
-    except (TkCasadiError, ValueError, TypeError) as exc:
-        print(f"{p.prog}: error: {exc}", file=sys.stderr)
+    except REPORTED_ERRORS as exc:
+        print(f"{p.prog}: error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
 
 
