@@ -102,6 +102,8 @@ class TransferRun:
     wall_seconds : float
     theta : final policy parameters
     prototypes : per episode of a Trapper Keeper row, prototypes made and seconds taken
+    log : the run's LearningLog (final GP model, policy, trajectories) when the run was
+        made in this process; not part of :meth:`to_dict` (None after :meth:`from_dict`)
     """
 
     algorithm: str
@@ -113,6 +115,7 @@ class TransferRun:
     wall_seconds: float
     theta: list[float] = field(default_factory=list)
     prototypes: list[dict] = field(default_factory=list)
+    log: LearningLog | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         R, P, T = self.rpt
@@ -182,4 +185,4 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     return TransferRun(algorithm=algorithm, seed=seed, rewards=rewards, rpt=rpt(rewards),
                        episodes=log.summary(), config=config, wall_seconds=wall,
                        theta=[float(v) for v in log.theta],
-                       prototypes=list(getattr(hook, "history", [])))
+                       prototypes=list(getattr(hook, "history", [])), log=log)

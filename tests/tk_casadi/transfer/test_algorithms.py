@@ -16,7 +16,12 @@ from tk_casadi.transfer.algorithms import (
     get_algorithm,
     prototype_count,
 )
-from tk_casadi.transfer.runner import check_compatible, run_transfer, target_options
+from tk_casadi.transfer.runner import (
+    TransferRun,
+    check_compatible,
+    run_transfer,
+    target_options,
+)
 
 
 def test_registry_names_the_paper_rows_and_the_variants():
@@ -97,6 +102,10 @@ def test_every_algorithm_runs_on_the_learner_at_ci_size(name, target, tiny_sourc
     expect_synth = {"pilco": 0, "qtl": 0, "transfer_all": m, "tk_all": m,
                     "tk_all_residual": m}.get(name, m - n)
     assert (second["n_real"], second["n_prototypes"]) == (n, expect_synth)
+    # the in-memory log: the final model was fitted on exactly that training set
+    assert run.log.model.n_points == n + expect_synth
+    assert run.log.theta.tolist() == run.theta
+    assert TransferRun.from_dict(run.to_dict()).log is None
     assert run.config["options"]["n_basis"] == tiny_source.n_basis
     assert run.config["options"]["search"]["max_iter"] == 3
     R, P, T = run.rpt
