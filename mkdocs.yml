@@ -48,8 +48,9 @@ nav:
   - Tutorials:
       - A GP dynamics model as a CasADi graph: tutorials/gp_dynamics.py
       - PILCO on the cart-pole: tutorials/pilco_cartpole.py
+      - Transfer to a heavier pole with Trapper Keeper: tutorials/transfer_cartpole.py
       - Exporting the policy and calling the generated C: tutorials/export_c.py
-      - MPC with the learned GP model: tutorials/mpc_gp.py
+      - MPC with a transferred GP model: tutorials/mpc_gp.py
   - Guides:
       - Export: export.md
       - Developing: developing.md

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -18,7 +20,48 @@ WRITES = {
     "pilco_cartpole.py": ["pilco_cartpole.png", "pilco_cartpole_run.json"],
     "export_c.py": ["cartpole_export/manifest.json", "cartpole_export/c/cartpole_example"],
     "mpc_gp.py": ["mpc_gp.png", "mpc_export/manifest.json"],
+    "transfer_cartpole.py": ["transfer_filters.png", "transfer_prototypes.png",
+                             "transfer_curves.png", "transfer_cartpole.json"],
 }
+
+
+def check_transfer_cartpole(out: Path) -> None:
+    """What the transfer tutorial printed and plotted is what the library should give."""
+    from tk_casadi.transfer import load_source, shipped_source
+
+    rec = json.loads((out / "transfer_cartpole.json").read_text())
+    src = load_source(shipped_source())
+    Z = np.array(rec["target_inputs"])
+    assert Z.shape == (40, src.input_dim)  # one full target episode, even at quick size
+    # the naive filter's rows are the k farthest from the target rows (brute force here)
+    d = np.sqrt(((src.inputs[:, None, :] - Z[None, :, :]) ** 2).sum(-1)).min(1)
+    k = rec["k_plot"]
+    chosen = np.array(rec["naive_plot_rows"])
+    assert len(chosen) == k == src.m // 2
+    rest = np.setdiff1d(np.arange(src.m), chosen)
+    assert d[chosen].min() >= d[rest].max()
+    laz = rec["lazaric_plot_rows"]
+    assert len(set(laz)) == k and all(0 <= i < src.m for i in laz)
+    # six error figures (2 filters x (2 readings + raw rows)), normalised RMSE in (0, 1)
+    assert rec["k"] == src.m - 40 and len(rec["errors"]) == 6
+    assert all(0 < e < 1 for e in rec["errors"].values())
+    # the learning runs: one per algorithm, the Trapper Keeper schedule m - t n
+    runs = {r["algorithm"]: r for r in rec["runs"]}
+    assert set(runs) == {"pilco", "tk_simple", "tk_simple_residual"}
+    for name, r in runs.items():
+        eps = r["episodes"]
+        assert len(r["rewards"]) == len(eps) == 3  # quick: 1 + 2 target episodes
+        assert r["R"] == pytest.approx(sum(r["rewards"]))
+        assert r["P"] == pytest.approx(np.mean(r["rewards"][-3:]))
+        assert eps[0]["kind"] == ("random" if name == "pilco" else "given-policy")
+        steps = 10  # quick episodes
+        for t, e in enumerate(eps[1:], start=1):
+            assert e["n_real"] == t * steps
+            assert e["n_prototypes"] == (0 if name == "pilco" else src.m - t * steps)
+
+
+#: checks of what a tutorial wrote, beyond the files existing
+CHECKS = {"transfer_cartpole.py": check_transfer_cartpole}
 
 
 def test_every_tutorial_is_listed_here_and_in_the_docs_nav():
@@ -50,3 +93,34 @@ def test_tutorial_runs_at_quick_size(path, tmp_path):
     assert run.returncode == 0, f"{path.name} failed:\n{run.stdout[-3000:]}\n{run.stderr[-3000:]}"
     for rel in WRITES[path.name]:
         assert (tmp_path / rel).is_file(), f"{path.name} did not write {rel}"
+    if path.name in CHECKS:
+        CHECKS[path.name](tmp_path)
+
+
+def _quick_env(tmp_path: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    env.update(TK_CASADI_QUICK="1", TK_CASADI_TUTORIAL_OUT=str(tmp_path), MPLBACKEND="Agg",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])))
+    return env
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("edit, message", [
+    (lambda rec: rec["model"]["targets"][0].__setitem__(0, 0.5),
+     "changed after the run wrote them"),
+    (lambda rec: rec["config"].__setitem__("factor", 3.0), "does not match its hash"),
+], ids=["data", "config"])
+def test_mpc_tutorial_refuses_an_edited_transfer_run(tmp_path, edit, message):
+    """The MPC tutorial plans only with the stored Trapper Keeper run as it was written."""
+    tut = tmp_path / "tutorials"
+    (tut / "data").mkdir(parents=True)
+    shutil.copy(ROOT / "docs" / "tutorials" / "mpc_gp.py", tut)
+    run_file = ROOT / "docs" / "tutorials" / "data" / "cartpole_tk_run.json"
+    rec = json.loads(run_file.read_text())
+    edit(rec)
+    (tut / "data" / run_file.name).write_text(json.dumps(rec))
+    run = subprocess.run([sys.executable, str(tut / "mpc_gp.py")], cwd=tmp_path,
+                         env=_quick_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0 and "DataError" in run.stderr and message in run.stderr, \
+        run.stderr[-2000:]
+    assert not (tmp_path / "mpc_gp.png").exists()

@@ -11,11 +11,15 @@
 # ---
 
 # %% [markdown]
-# # Model-predictive control with the learned GP model
+# # Model-predictive control with a transferred GP model
 #
-# PILCO's product is a policy, but its GP dynamics model is useful on its own: here it is
-# the prediction model of an IPOPT-solved MPC that swings up and balances the dm-control
-# cart-pole, compared in closed loop with the RBF policy learned on the same model.
+# PILCO's product is a policy, but its GP dynamics model is useful on its own. Here the
+# model is one that **Trapper Keeper transferred**: the target GP of a run that started
+# from the cart-pole with a 0.5 kg pole and learned the pole twice as heavy (1.0 kg) in
+# five episodes, with prototypes made from the light pole's transitions filling its
+# training set (see [the transfer tutorial](transfer_cartpole.py)). That model is the
+# prediction model of an IPOPT-solved MPC that swings up and balances the heavy pole,
+# compared in closed loop with the RBF policy the same run learned on it.
 #
 # **Formulation.** Every control step solves, with CasADi's `Opti` and IPOPT,
 #
@@ -57,12 +61,17 @@ def tutorial_dir() -> Path:
     raise FileNotFoundError("run this tutorial from the repository or docs/tutorials")
 
 
+import hashlib  # noqa: E402
+
 import casadi as ca  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import models  # noqa: E402
 from tk_casadi import export as ex  # noqa: E402
+from tk_casadi.errors import DataError  # noqa: E402
+from tk_casadi.results import config_hash, read_json  # noqa: E402
+from tk_casadi.transfer import ALGORITHMS, load_source, rpt, shipped_source  # noqa: E402
 
 STARTS = 1 if QUICK else 10      # initial states drawn from the plant's distribution
 STEPS = 30 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
@@ -71,21 +80,71 @@ WIDTH = 0.5                      # m, width of the MPC's saturating cost
 RHO = 0.01                       # action penalty
 
 # %% [markdown]
-# ## The learned model
+# ## The transferred model
 #
-# This is the only line that chooses the model: the final model (and policy) of a PILCO
-# run on the cart-pole (`tk-casadi learn --plant cartpole --episodes 4 --basis 50
-# --max-iter 150 --max-time 400 --seed 4 --out ...`). Any other bundle of a GP model and
-# a policy for a plant works the same, e.g. one learned with transfer; the plant below is
-# built from the bundle's recorded parameters.
+# The run is stored in `data/cartpole_tk_run.json`, written by
+# `python docs/tutorials/data/make_cartpole_tk_run.py` (about a minute on one core):
+# `tk_simple_residual` (Trapper Keeper, naive filter, residual reading) from the source
+# artefact shipped with the package to the 1.0 kg pole, 1 + 4 target episodes, 60 IPOPT
+# iterations per policy search, seed 1 (the settings of `tk-casadi demo`). It is a result
+# file with its configuration and the configuration's SHA-256, and it holds the final GP
+# model (real rows and the remaining prototypes, with the hyper-parameters) and policy in
+# the layout `tk_casadi.export.read_run` reads.
+#
+# Before the model is used, `read_transfer_run` checks that the file is what it says: its
+# configuration and its data match their SHA-256; it was made from *this* package's
+# shipped source (the SHA-256 of the source's manifest), by a Trapper Keeper row, for a
+# pole twice the source's; the recorded R/P/T are those of its rewards; the model has as
+# many rows as the run's last episode fitted; and `read_run` checks every array's shape.
 
 # %%
-bundle = ex.read_run(tutorial_dir() / "data" / "cartpole_pilco_run.json")
+RUN = tutorial_dir() / "data" / "cartpole_tk_run.json"
+
+
+def read_transfer_run(path: Path) -> tuple[ex.ExportBundle, dict]:
+    """The bundle (model, policy) of a stored Trapper Keeper run, after checking it."""
+    rec = read_json(path)
+    cfg = rec.get("config") if isinstance(rec, dict) else None
+    if not isinstance(cfg, dict) or rec.get("config_hash") != config_hash(cfg):
+        raise DataError(f"{path}: the configuration does not match its hash")
+    data = {k: v for k, v in rec.items()
+            if k not in ("config", "config_hash", "versions", "payload_sha256")}
+    if rec.get("payload_sha256") != config_hash(data):
+        raise DataError(f"{path}: the data were changed after the run wrote them")
+    src_dir = shipped_source()
+    src_sha = hashlib.sha256((src_dir / "manifest.json").read_bytes()).hexdigest()
+    if cfg.get("source_manifest_sha256") != src_sha:
+        raise DataError(f"{path}: made from another source artefact than {src_dir}")
+    if cfg.get("algorithm") not in ALGORITHMS or not cfg["algorithm"].startswith("tk_"):
+        raise DataError(f"{path}: not a Trapper Keeper run ({cfg.get('algorithm')!r})")
+    source = load_source(src_dir)
+    want = dict(source.plant_params, pole_mass=cfg["factor"] * source.plant_params["pole_mass"])
+    if cfg["factor"] != 2.0 or cfg.get("plant_params") != want:
+        raise DataError(f"{path}: the target is not the pole twice as heavy")
+    run = rec["run"]
+    if tuple(rpt(run["rewards"])) != (run["R"], run["P"], run["T"]):
+        raise DataError(f"{path}: the recorded R/P/T are not those of the rewards")
+    b = ex.read_run(path)
+    last = run["episodes"][-1]
+    if (b.plant.params != want or b.model.n_points != last["n_real"] + last["n_prototypes"]
+            or b.theta.tolist() != run["theta"]):
+        raise DataError(f"{path}: the model or policy is not the run's last one")
+    return b, rec
+
+
+bundle, record = read_transfer_run(RUN)
+run = record["run"]
+print(f"{record['config']['algorithm']} on {bundle.plant.name} {bundle.plant.params}")
+print(f"target rewards per episode: {', '.join(f'{r:.1f}' for r in run['rewards'])} "
+      f"(R {run['R']:.1f}, P {run['P']:.1f}, T {run['T']})")
+last = run["episodes"][-1]
+print(f"GP on {bundle.model.n_points} rows ({last['n_real']} real, {last['n_prototypes']} "
+      f"prototypes); {type(bundle.policy).__name__}")
 
 # %%
+# the simulator: the heavy pole, built from the bundle's recorded parameters
 plant = models.load(bundle.plant.name, **bundle.plant.params)
-print(f"{bundle.plant.name} {bundle.plant.params}")
-print(f"GP on {bundle.model.n_points} transitions; {type(bundle.policy).__name__}")
+assert plant.params.pole_mass == 1.0
 
 # %% [markdown]
 # The MPC uses the exported, reloaded functions: what works here works for a CasADi
@@ -233,7 +292,8 @@ axes[2].set_ylabel("cart position x (m)")
 for ax in axes:
     ax.set_xlabel("time (s)")
 axes[0].legend()
-fig.suptitle("closed loop on the dm-control cart-pole: MPC on the GP mean vs the RBF policy")
+fig.suptitle("closed loop, cart-pole with a 1.0 kg pole: MPC on the transferred GP's "
+             "mean vs the RBF policy of the same run")
 fig.tight_layout()
 fig.savefig(OUT / "mpc_gp.png", dpi=110)
 plt.show()
