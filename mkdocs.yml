@@ -49,6 +49,7 @@ nav:
       - A GP dynamics model as a CasADi graph: tutorials/gp_dynamics.py
       - PILCO on the cart-pole: tutorials/pilco_cartpole.py
       - Transfer to a heavier pole with Trapper Keeper: tutorials/transfer_cartpole.py
+      - "Quadcopter to helicopter: transfer with a sparse GP": tutorials/quadcopter_helicopter.py
       - Exporting the policy and calling the generated C: tutorials/export_c.py
       - MPC with a transferred GP model: tutorials/mpc_gp.py
   - Guides:

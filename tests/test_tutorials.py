@@ -22,6 +22,9 @@ WRITES = {
     "mpc_gp.py": ["mpc_gp.png", "mpc_export/manifest.json"],
     "transfer_cartpole.py": ["transfer_filters.png", "transfer_prototypes.png",
                              "transfer_curves.png", "transfer_cartpole.json"],
+    "quadcopter_helicopter.py": ["aircraft_autopilot.png", "aircraft_dynamics_difference.png",
+                                 "quadcopter_helicopter.png", "quadcopter_helicopter.json",
+                                 "quadcopter_source/manifest.json"],
 }
 
 
@@ -60,8 +63,38 @@ def check_transfer_cartpole(out: Path) -> None:
             assert e["n_prototypes"] == (0 if name == "pilco" else src.m - t * steps)
 
 
+def check_quadcopter_helicopter(out: Path) -> None:
+    """Quick size: the source and every target model above 8 points are FITC sparse GPs."""
+    from tk_casadi.transfer import load_source
+
+    rec = json.loads((out / "quadcopter_helicopter.json").read_text())
+    src = load_source(out / "quadcopter_source")
+    assert src.plant_name == "quadcopter" and src.state_dim == 12 and src.action_dim == 4
+    assert src.m == rec["source_m"] == 3 * 6  # 1 random + 2 controlled 6-step episodes
+    assert src.input_dim == 19  # 9 non-angle states + 3 sin/cos pairs + 4 actions
+    # the autopilot reaches the target on both aircraft (it is the reference)
+    for name in ("quadcopter", "helicopter"):
+        assert min(rec["reference"][name]) > 30, rec["reference"]
+    # the aircraft differ most in yaw: the helicopter's tail rotor
+    diff = rec["dynamics_difference"]
+    assert max(diff, key=diff.get) == "r" and all(np.isfinite(list(diff.values())))
+    run = rec["run"]
+    assert run["algorithm"] == "tk_simple" and len(run["rewards"]) == 3
+    for t, e in enumerate(run["episodes"][1:], start=1):  # m rows in all: t n real
+        assert (e["n_real"], e["n_prototypes"]) == (6 * t, src.m - 6 * t)
+    assert rec["target_model"] == "SparseGPModel" and rec["target_model_inducing"] == 5
+    assert rec["target_model_points"] == src.m > rec["max_full_points"]
+
+
 #: checks of what a tutorial wrote, beyond the files existing
-CHECKS = {"transfer_cartpole.py": check_transfer_cartpole}
+CHECKS = {"transfer_cartpole.py": check_transfer_cartpole,
+          "quadcopter_helicopter.py": check_quadcopter_helicopter}
+
+
+def _has_sparse_gp() -> bool:
+    import tk_casadi.gp
+
+    return hasattr(tk_casadi.gp, "SparseGPModel")
 
 
 def test_every_tutorial_is_listed_here_and_in_the_docs_nav():
@@ -85,6 +118,9 @@ def test_tutorials_are_jupytext_percent_scripts():
 def test_tutorial_runs_at_quick_size(path, tmp_path):
     if path.name == "export_c.py" and shutil.which("gcc") is None:
         pytest.skip("the export tutorial compiles C with gcc")
+    if path.name == "quadcopter_helicopter.py" and not _has_sparse_gp():
+        # written against branch `sparse` before it was merged: remove once it is
+        pytest.skip("needs the FITC sparse GP (tk_casadi.gp.SparseGPModel)")
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # each picks its own
     env.update(TK_CASADI_QUICK="1", TK_CASADI_TUTORIAL_OUT=str(tmp_path), MPLBACKEND="Agg",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])))
