@@ -86,7 +86,8 @@ RHO = 0.01                       # action penalty
 # `python docs/tutorials/data/make_cartpole_tk_run.py` (about a minute on one core):
 # `tk_simple_residual` (Trapper Keeper, naive filter, residual reading) from the source
 # artefact shipped with the package to the 1.0 kg pole, 1 + 4 target episodes, 60 IPOPT
-# iterations per policy search, seed 1 (the settings of `tk-casadi demo`). It is a result
+# iterations per policy search, seed 1 (the settings of `tk-casadi demo`; the same run as
+# the `tk_simple_residual` row of the transfer tutorial at full size). It is a result
 # file with its configuration and the configuration's SHA-256, and it holds the final GP
 # model (real rows and the remaining prototypes, with the hyper-parameters) and policy in
 # the layout `tk_casadi.export.read_run` reads.

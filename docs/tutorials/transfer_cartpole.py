@@ -162,17 +162,20 @@ for ax, idx, name in ((axes[0], naive_idx, "naive filter"),
     ax.set_title(name)
     ax.set_xlabel("pole angle theta (rad, pi upright)")
 axes[0].set_ylabel("theta_dot (rad/s)")
-axes[0].legend(fontsize=8, loc="upper left")
+axes[0].legend(fontsize=8, loc="upper left", scatterpoints=1)
 fig.tight_layout()
 fig.savefig(OUT / "transfer_filters.png", dpi=110)
 plt.show()
 
 # %% [markdown]
-# The naive filter's distance is taken in the raw input units, where `theta_dot` (±10
-# rad/s) dominates: it keeps the rows at angular velocities the target episode did not
-# reach. Lazaric's relevance is close to 1 for almost every row here (6 input dimensions,
-# 40 target rows: few source rows have target rows within a kernel width), so its draw is
-# nearly uniform.
+# The naive filter's distance is taken in all six input columns (cart position and
+# velocity, angular velocity, `sin`, `cos`, force) in their raw units, so a row that looks
+# close to the target episode in this picture can be far from it in the others. In this run
+# most of the rows it keeps are the source's balancing rows near θ = π: the heavy pole
+# passed the top too, but with the cart drifting more than a metre to the side, where
+# the source never balanced it. Lazaric's relevance is close to 1 for almost every row
+# (6 input dimensions, 40 target rows: few source rows have target rows within a kernel
+# width), so its draw is nearly uniform.
 
 # %% [markdown]
 # ## 3. How good are the prototypes?
