@@ -52,6 +52,7 @@ import numpy as np
 from tk_casadi.compiled import load_external
 from tk_casadi.errors import DataError
 from tk_casadi.gp.moment_matching import GP2_JITTER
+from tk_casadi.symbolic import flush_tiny
 
 __all__ = ["fused_gp_moments", "compiled_gp_moments", "pair_index"]
 
@@ -732,14 +733,14 @@ def fused_gp_moments(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
     c_mean, P_list = [], []
     for a in range(E):
         scale = ca.DM(np.outer(iell[:, a], iell[:, a]))
-        B = s * scale + eye  # iL s iL + I
+        B = flush_tiny(s * scale + eye)  # iL s iL + I; tiny entries: see flush_tiny
         P_list.append(ca.inv(B) * scale)  # iL B^-1 iL
         c_mean.append(np.exp(2.0 * H[D, a]) / ca.sqrt(ca.det(B)))
     U_list, V_list, C_list, tR, c_pair = [], [], [], [], []
     for a in range(E):
         for b in range(a + 1):
             la, lb = ell2inv[:, a], ell2inv[:, b]
-            R = s * ca.DM(np.tile(la + lb, (D, 1))) + eye  # s diag(la + lb) + I
+            R = flush_tiny(s * ca.DM(np.tile(la + lb, (D, 1))) + eye)  # s diag(la+lb) + I
             tR.append(1.0 / ca.sqrt(ca.det(R)))
             Qm = ca.solve(R, s) / 2
             U = Qm * ca.DM(np.outer(la, la)) - ca.DM(np.diag(la / 2))
