@@ -91,12 +91,6 @@ CHECKS = {"transfer_cartpole.py": check_transfer_cartpole,
           "quadcopter_helicopter.py": check_quadcopter_helicopter}
 
 
-def _has_sparse_gp() -> bool:
-    import tk_casadi.gp
-
-    return hasattr(tk_casadi.gp, "SparseGPModel")
-
-
 def test_every_tutorial_is_listed_here_and_in_the_docs_nav():
     assert {p.name for p in TUTORIALS} == set(WRITES)
     nav = (ROOT / "mkdocs.yml").read_text()
@@ -118,9 +112,6 @@ def test_tutorials_are_jupytext_percent_scripts():
 def test_tutorial_runs_at_quick_size(path, tmp_path):
     if path.name == "export_c.py" and shutil.which("gcc") is None:
         pytest.skip("the export tutorial compiles C with gcc")
-    if path.name == "quadcopter_helicopter.py" and not _has_sparse_gp():
-        # written against branch `sparse` before it was merged: remove once it is
-        pytest.skip("needs the FITC sparse GP (tk_casadi.gp.SparseGPModel)")
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # each picks its own
     env.update(TK_CASADI_QUICK="1", TK_CASADI_TUTORIAL_OUT=str(tmp_path), MPLBACKEND="Agg",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])))
