@@ -53,6 +53,7 @@ nav:
       - Exporting the policy and calling the generated C: tutorials/export_c.py
       - MPC with a transferred GP model: tutorials/mpc_gp.py
   - Guides:
+      - Trapper Keeper transfer: transfer.md
       - Export: export.md
       - Developing: developing.md
   - Reference notes:
@@ -68,4 +69,5 @@ nav:
       - Learning and policies: api/learning.md
       - Moment matching: api/moments.md
       - Export and pictures: api/export.md
+      - Transfer and studies: api/transfer.md
       - Plants, validation, results, errors: api/core.md
