@@ -8,6 +8,8 @@ site_description: Trapper Keeper transfer learning on PILCO-style GP models buil
 docs_dir: docs
 site_dir: site
 strict: true
+hooks:
+  - docs/hooks.py
 
 theme:
   name: material
