@@ -75,7 +75,7 @@ def test_parse_params_types_and_messages():
     assert type(parse_params(["dt=1"], "cartpole")["dt"]) is float
     for bad, name in (("episode_steps=2.5", "episode_steps"), ("pole_mass=heavy", "pole_mass"),
                       ("substeps=", "substeps")):
-        with pytest.raises(OptionError, match=f"--param {name}: expected a"):
+        with pytest.raises(OptionError, match=f"--param {name}: expected an? (int|float)"):
             parse_params([bad], "cartpole")
     with pytest.raises(OptionError, match="NAME=VALUE"):
         parse_params(["pole_mass"], "cartpole")

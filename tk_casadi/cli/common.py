@@ -69,7 +69,8 @@ def _convert(name: str, kind, text: str):
         return json.loads(text)
     except ValueError as exc:
         tname = getattr(kind, "__name__", str(kind))
-        raise OptionError(f"--param {name}: expected a {tname}, got {text!r}") from exc
+        article = "an" if tname[:1] in "aeiou" else "a"
+        raise OptionError(f"--param {name}: expected {article} {tname}, got {text!r}") from exc
 
 
 def parse_params(items: Iterable[str] | None, plant: str) -> dict:
