@@ -37,6 +37,7 @@ from pathlib import Path
 import casadi as ca
 
 from tk_casadi.errors import CompiledCodeWarning
+from tk_casadi.results import file_sha256
 
 __all__ = ["FLAGS", "SAFE_FLAGS", "cache_dir", "compile_library", "disabled", "load_external"]
 
@@ -104,20 +105,12 @@ def _load_mvec() -> None:
         pass
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _verified(lib: Path) -> bool:
     """The cached library exists and matches the checksum stored beside it."""
     side = lib.with_suffix(".sha256.json")
     try:
         info = json.loads(side.read_text())
-        return (lib.stat().st_size == info["size"]) and _sha256(lib) == info["sha256"]
+        return (lib.stat().st_size == info["size"]) and file_sha256(lib) == info["sha256"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
@@ -143,7 +136,7 @@ def _build(cc: str, name: str, source: str, lib: Path) -> str | None:
         else:
             return f"the C compiler failed: {err.strip()[:500]}"
         side_tmp = Path(tmp) / "side.json"
-        side_tmp.write_text(json.dumps({"sha256": _sha256(tmp_lib),
+        side_tmp.write_text(json.dumps({"sha256": file_sha256(tmp_lib),
                                         "size": tmp_lib.stat().st_size}))
         os.replace(tmp_lib, lib)  # atomic: concurrent builders never see half a file
         os.replace(side_tmp, lib.with_suffix(".sha256.json"))

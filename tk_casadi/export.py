@@ -57,7 +57,6 @@ received from someone you trust, as you would a Python file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import re
@@ -83,7 +82,7 @@ from tk_casadi.gp import GPModel
 from tk_casadi.learner import LearningLog
 from tk_casadi.plant import Plant
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.results import read_json, versions
+from tk_casadi.results import file_sha256, json_sha256, read_json, versions
 from tk_casadi.rollout import DynamicsData, RolloutSpec, build_step_function
 
 __all__ = [
@@ -109,18 +108,6 @@ FORMATS = ("casadi", "c")
 MANIFEST = "manifest.json"
 #: class names of the Functions an exported graph may contain (no External, no Callback)
 _PURE = ("MXFunction", "SXFunction")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _canonical(obj) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
 def _prefix(name: str) -> str:
@@ -406,7 +393,7 @@ class ExportBundle:
             p = Path(path)
             source["path"] = str(p.resolve())
             if (p / MANIFEST).is_file():
-                source["manifest_file_sha256"] = _sha256(p / MANIFEST)
+                source["manifest_file_sha256"] = file_sha256(p / MANIFEST)
         return cls(plant=info, model=model, policy=artifact.policy(), theta=artifact.theta,
                    source=source)
 
@@ -464,7 +451,7 @@ def read_run(path: str | os.PathLike) -> ExportBundle:
         raise DataError(f"{p}: model: {exc}") from None
     policy = _policy_from_record(rec["policy"], f"{where}: policy")
     theta = _array(rec, "theta", where, ndim=1)
-    source = {"kind": "run", "path": str(p.resolve()), "sha256": _sha256(p)}
+    source = {"kind": "run", "path": str(p.resolve()), "sha256": file_sha256(p)}
     if "seed" in rec:
         source["seed"] = rec["seed"]
     try:
@@ -809,7 +796,7 @@ def export(bundle: ExportBundle, directory: str | os.PathLike,
     files = {}
     for path in sorted(q for q in out.rglob("*") if q.is_file() and q.name != MANIFEST):
         rel = path.relative_to(out).as_posix()
-        files[rel] = _sha256(path)
+        files[rel] = file_sha256(path)
     info, model = bundle.plant, bundle.model
     D = model.input_dim
     manifest = {
@@ -831,7 +818,7 @@ def export(bundle: ExportBundle, directory: str | os.PathLike,
         "source": bundle.source,
         "files": files,
     }
-    manifest["manifest_sha256"] = hashlib.sha256(_canonical(manifest)).hexdigest()
+    manifest["manifest_sha256"] = json_sha256(manifest)
     fd, tmp = tempfile.mkstemp(dir=out, prefix=".manifest.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
         fh.write(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -862,7 +849,7 @@ def _read_manifest(path: Path) -> dict:
                                        f"is not supported (this tk_casadi reads "
                                        f"{FORMAT_VERSION})")
     recorded = manifest.pop("manifest_sha256", None)
-    if recorded != hashlib.sha256(_canonical(manifest)).hexdigest():
+    if recorded != json_sha256(manifest):
         raise ExportChecksumError(path, "the manifest's content does not match its "
                                         "manifest_sha256 (edited or damaged)")
     for key, kind in (("functions", dict), ("plant", dict), ("model", dict),
@@ -930,7 +917,7 @@ def verify(directory: str | os.PathLike) -> dict:
             raise ExportFormatError(mpath, f"file {rel!r} lies outside the export folder")
         if not path.is_file():
             raise ExportMissingError(path, "file listed in the manifest is missing")
-        if _sha256(path) != sha:
+        if file_sha256(path) != sha:
             raise ExportChecksumError(path, "SHA-256 differs from the manifest's (altered, "
                                             "replaced or damaged file)")
     for name, entry in manifest["functions"].items():

@@ -90,6 +90,22 @@ def to_jsonable(obj: Any) -> Any:
     raise DataError(f"cannot store a {type(obj).__name__} in a result file: {obj!r}")
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (read in 1 MiB blocks), as a hex string."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def json_sha256(obj: Any) -> str:
+    """SHA-256 of ``obj``'s canonical JSON (sorted keys, no spaces), as a hex string; what
+    the manifests of source artefacts and exports record of themselves."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+                          ).hexdigest()
+
+
 def config_hash(config: Mapping) -> str:
     """SHA-256 of the configuration's canonical JSON (sorted keys, strict numbers)."""
     text = json.dumps(to_jsonable(config), sort_keys=True, separators=(",", ":"),

@@ -29,7 +29,6 @@ name the file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -52,7 +51,7 @@ from tk_casadi.errors import (
 )
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.results import versions
+from tk_casadi.results import file_sha256, json_sha256, versions
 
 __all__ = [
     "ArtifactChecksumError",
@@ -229,18 +228,6 @@ def source_from_log(log: LearningLog, seed: int | None = None) -> SourceArtifact
 
 
 # ------------------------------------------------------------------------------ write
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _canonical(obj) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
-
-
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """An ``.npz`` np.load reads, with fixed timestamps (same arrays -> same bytes)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -296,7 +283,7 @@ def save_source(log: LearningLog | SourceArtifact, directory, seed: int | None =
     files = {}
     for name, content in arrays.items():
         _write_npz(out / name, {k: np.asarray(v) for k, v in content.items()})
-        files[name] = _sha256(out / name)
+        files[name] = file_sha256(out / name)
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -314,7 +301,7 @@ def save_source(log: LearningLog | SourceArtifact, directory, seed: int | None =
         "versions": art.versions,
         "files": files,
     }
-    manifest["manifest_sha256"] = hashlib.sha256(_canonical(manifest)).hexdigest()
+    manifest["manifest_sha256"] = json_sha256(manifest)
     _write_text(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return out / MANIFEST
 
@@ -336,7 +323,7 @@ def _read_manifest(path: Path) -> dict:
         raise ArtifactFormatError(path, f"format_version {manifest.get('format_version')!r} "
                                         f"is not supported (expected {FORMAT_VERSION})")
     recorded = manifest.pop("manifest_sha256", None)
-    if recorded != hashlib.sha256(_canonical(manifest)).hexdigest():
+    if recorded != json_sha256(manifest):
         raise ArtifactChecksumError(path, "the manifest's content does not match its "
                                           "manifest_sha256 (edited or damaged)")
     for key in ("plant", "policy", "transitions", "files"):
@@ -350,7 +337,7 @@ def _read_npz(path: Path, expected_sha: str | None, keys: tuple[str, ...]) -> di
         raise ArtifactMissingError(path, "file of the source artefact is missing")
     if expected_sha is None:
         raise ArtifactFormatError(path, "the manifest records no checksum for this file")
-    if _sha256(path) != expected_sha:
+    if file_sha256(path) != expected_sha:
         raise ArtifactChecksumError(path, "SHA-256 differs from the manifest's "
                                           "(altered or replaced file)")
     try:
