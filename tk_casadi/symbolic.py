@@ -147,3 +147,62 @@ def flush_tiny(x, tiny: float = TINY):
     matrix of the same type and shape
     """
     return x * (ca.fabs(x) >= tiny)
+
+
+class ValueGradientCallback(ca.Callback):
+    """A scalar function of ``n_vars`` variables evaluated in NumPy, whose Jacobian is its
+    exact gradient (for IPOPT objectives such as the GP and FITC likelihoods).
+
+    Subclasses set ``n_vars``, define ``value(x) -> float`` and ``gradient(x) -> (n_vars,)``
+    for a 1-D ``x``, and call ``self.construct(name, opts)`` at the end of ``__init__``.
+    """
+
+    n_vars: int
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.n_vars, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self.value(np.array(arg[0], dtype=float).reshape(-1))]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jacobian = _GradientCallback(name, self, opts)  # keep a reference alive
+        return self._jacobian
+
+
+class _GradientCallback(ca.Callback):
+    """Jacobian of a :class:`ValueGradientCallback`: inputs ``(x, value)``, output
+    ``(1, n_vars)``."""
+
+    def __init__(self, name: str, parent: ValueGradientCallback, opts):
+        ca.Callback.__init__(self)
+        self._parent = parent
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self._parent.n_vars, 1) if i == 0 else ca.Sparsity(1, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, self._parent.n_vars)
+
+    def eval(self, arg):
+        x = np.array(arg[0], dtype=float).reshape(-1)
+        return [ca.DM(self._parent.gradient(x)).T]

@@ -19,6 +19,7 @@ import scipy.linalg
 
 from tk_casadi.errors import NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
+from tk_casadi.symbolic import ValueGradientCallback
 
 __all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient"]
 
@@ -99,7 +100,7 @@ def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
     return lml, _lml_gradient(parts)
 
 
-class LMLCallback(ca.Callback):
+class LMLCallback(ValueGradientCallback):
     """``h (D+2) -> LML(h)`` with an exact Jacobian, evaluated in NumPy/SciPy.
 
     A non-positive-definite kernel matrix gives ``-inf`` (IPOPT then cuts its step back).
@@ -117,7 +118,7 @@ class LMLCallback(ca.Callback):
         self._grad: np.ndarray | None = None
         self.n_value = 0
         self.n_grad = 0
-        self._jac = None
+        self.n_vars = self._nh
         self.construct(name, {})
 
     def _at(self, h: np.ndarray) -> None:
@@ -144,52 +145,3 @@ class LMLCallback(ca.Callback):
             else:
                 self._grad = _lml_gradient(self._parts)
         return self._grad
-
-    def get_n_in(self):
-        return 1
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._nh, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1)
-
-    def eval(self, arg):
-        return [self.value(np.array(arg[0], dtype=float).reshape(-1))]
-
-    def has_jacobian(self):
-        return True
-
-    def get_jacobian(self, name, inames, onames, opts):
-        self._jac = _LMLGradCallback(name, self, opts)  # keep a reference alive
-        return self._jac
-
-
-class _LMLGradCallback(ca.Callback):
-    """Jacobian of :class:`LMLCallback`: inputs ``(h, lml)``, output ``(1, D+2)``."""
-
-    def __init__(self, name: str, parent: LMLCallback, opts):
-        ca.Callback.__init__(self)
-        self._parent = parent
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._parent._nh, 1) if i == 0 else ca.Sparsity(1, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, self._parent._nh)
-
-    def eval(self, arg):
-        h = np.array(arg[0], dtype=float).reshape(-1)
-        return [ca.DM(self._parent.gradient(h)).T]
-
-

@@ -53,7 +53,7 @@ from tk_casadi.gp.kernel import se_ard
 from tk_casadi.gp.model import FitReport
 from tk_casadi.gp.moment_matching import gp_moments_graph
 from tk_casadi.gp.posterior import check_training_data
-from tk_casadi.symbolic import as_covariance, is_symbolic, symbolic_type
+from tk_casadi.symbolic import ValueGradientCallback, as_covariance, is_symbolic, symbolic_type
 from tk_casadi.validation import Fields, check_finite
 
 __all__ = ["SparseFitReport", "SparseGPFitOptions", "SparseGPModel", "fit_sparse_gp",
@@ -421,7 +421,7 @@ def kmeans_inducing(inputs, n_inducing: int, rng: np.random.Generator,
 #: The initial point's ``log(alpha / sigma)`` is kept this far below ``log snr_max``.
 _SNR_MARGIN = 0.01
 
-class _FITCObjective(ca.Callback):
+class _FITCObjective(ValueGradientCallback):
     """``z -> sum_a FITC LML_a`` with an exact Jacobian (NumPy), over
     ``z = [log_hyp[:, 0]; ...; log_hyp[:, E-1]; inducing.ravel()]``.
 
@@ -440,7 +440,7 @@ class _FITCObjective(ca.Callback):
         self._parts: list | None = None
         self.n_value = 0
         self.n_grad = 0
-        self._jac = None
+        self.n_vars = self.nz
         self.construct(name, {})
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -485,53 +485,6 @@ class _FITCObjective(ca.Callback):
                 self._grad = np.concatenate([gH.T.ravel(), gZ.ravel()])
             self._parts = None  # the factors are large (M x n per output)
         return self._grad
-
-    def get_n_in(self):
-        return 1
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.nz, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1)
-
-    def eval(self, arg):
-        return [self.value(np.array(arg[0], dtype=float).reshape(-1))]
-
-    def has_jacobian(self):
-        return True
-
-    def get_jacobian(self, name, inames, onames, opts):
-        self._jac = _FITCGradient(name, self, opts)  # keep a reference alive
-        return self._jac
-
-
-class _FITCGradient(ca.Callback):
-    """Jacobian of :class:`_FITCObjective`: inputs ``(z, value)``, output ``(1, nz)``."""
-
-    def __init__(self, name: str, parent: _FITCObjective, opts):
-        ca.Callback.__init__(self)
-        self._parent = parent
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._parent.nz, 1) if i == 0 else ca.Sparsity(1, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, self._parent.nz)
-
-    def eval(self, arg):
-        z = np.array(arg[0], dtype=float).reshape(-1)
-        return [ca.DM(self._parent.gradient(z)).T]
 
 
 def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | None = None,
