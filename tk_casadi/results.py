@@ -108,9 +108,7 @@ def json_sha256(obj: Any) -> str:
 
 def config_hash(config: Mapping) -> str:
     """SHA-256 of the configuration's canonical JSON (sorted keys, strict numbers)."""
-    text = json.dumps(to_jsonable(config), sort_keys=True, separators=(",", ":"),
-                      allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return json_sha256(to_jsonable(config))  # to_jsonable leaves no NaN or inf
 
 
 def write_json_atomic(path: str | os.PathLike, payload: Any) -> Path:
