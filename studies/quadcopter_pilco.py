@@ -30,7 +30,8 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import models  # noqa: E402
-from models.autopilot import reference_reward  # noqa: E402
+from models.autopilot import Autopilot, reference_reward  # noqa: E402
+from tk_casadi.cli.common import parse_params  # noqa: E402
 from tk_casadi.gp import GPFitOptions, SparseGPFitOptions, SparseGPModel  # noqa: E402
 from tk_casadi.learner import Learner, LearnerOptions  # noqa: E402
 from tk_casadi.results import load_result, write_json_atomic, write_result  # noqa: E402
@@ -48,7 +49,7 @@ def _save_npz_atomic(path: Path, **arrays) -> None:
 def options(args) -> LearnerOptions:
     return LearnerOptions(
         episodes=args.episodes, horizon=args.horizon, episode_steps=args.episode_steps,
-        n_basis=args.basis, gp=GPFitOptions(max_iter=args.gp_iters),
+        policy=args.policy, n_basis=args.basis, gp=GPFitOptions(max_iter=args.gp_iters),
         search=SearchOptions(max_iter=args.max_iter, max_wall_time=args.max_time),
         max_full_points=args.max_full_points, n_inducing=args.n_inducing,
         sparse_gp=SparseGPFitOptions(max_iter=args.sparse_iters))
@@ -68,8 +69,13 @@ def _check_seed_result(record: dict) -> None:
         raise ValueError("incomplete: wrong number of episodes")
 
 
+def plant_overrides(args) -> dict:
+    """The ``--param NAME=VALUE`` overrides of the quadcopter's parameters."""
+    return parse_params(args.param, "quadcopter")
+
+
 def run_seed(seed: int, args, out: Path) -> dict:
-    plant = models.load("quadcopter")
+    plant = models.load("quadcopter", **plant_overrides(args))
     opts = options(args)
     rows: list[dict] = []
     progress = out / f"seed_{seed}_progress.json"
@@ -90,7 +96,19 @@ def run_seed(seed: int, args, out: Path) -> dict:
               f"fit {rec.fit_seconds:5.1f} s  search {rec.search_seconds:5.1f} s "
               f"[{rec.search_status}]", flush=True)
 
-    log = Learner(plant, opts, on_episode=show).run(np.random.default_rng(seed))
+    learner = Learner(plant, opts, on_episode=show)
+    theta0, imitation = None, None
+    if args.init == "autopilot":   # the jump start: clone the autopilot (DAgger), then PILCO
+        pilot = Autopilot(plant)
+        im = learner.imitate(pilot.action, np.random.default_rng([seed, 2]),
+                             rounds=args.imitation_rounds, start=pilot.start)
+        theta0, imitation = im.theta, im.to_dict()
+        last = im.rounds[-1]
+        print(f"  seed {seed} autopilot clone: {im.flights} flights, error {last['error']:.4f}, "
+              f"clone rewards {', '.join(f'{r:.1f}' for r in last['clone_rewards'])} "
+              f"(autopilot {', '.join(f'{r:.1f}' for r in im.expert_rewards)} with action "
+              f"noise), {im.seconds:.1f} s", flush=True)
+    log = learner.run(np.random.default_rng(seed), theta0=theta0)
     X, Y = log.inputs_targets()
     model = log.model
     sparse = isinstance(model, SparseGPModel)
@@ -103,7 +121,7 @@ def run_seed(seed: int, args, out: Path) -> dict:
     if model is not None:  # the source artefact a transfer run reads (tk_casadi.transfer)
         save_source(log, out / f"seed_{seed}_source", seed=seed)
     return {"seed": seed, "rewards": log.rewards.tolist(), "episodes": rows,
-            "final_model": "sparse" if sparse else "full",
+            "final_model": "sparse" if sparse else "full", "imitation": imitation,
             "options": seed_config(args, seed),
             "wall_seconds": time.perf_counter() - t0}
 
@@ -113,6 +131,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=30, help="controlled episodes")
+    ap.add_argument("--policy", choices=("rbf", "linear"), default="rbf",
+                    help="policy class (linear: PILCO's conlin, which can copy the LQR "
+                         "autopilot)")
+    ap.add_argument("--init", choices=("random", "autopilot"), default="random",
+                    help="first policy: PILCO's random episode, or a clone of the autopilot "
+                         "(Learner.imitate; the jump start of paper section 4)")
+    ap.add_argument("--imitation-rounds", type=int, default=2,
+                    help="fits of the autopilot clone (the first on noisy autopilot flights, "
+                         "then DAgger rounds)")
     ap.add_argument("--basis", type=int, default=10)
     ap.add_argument("--horizon", type=int, default=None, help="planning horizon (50)")
     ap.add_argument("--episode-steps", type=int, default=None, help="episode length (50)")
@@ -122,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sparse-iters", type=int, default=50, help="sparse-GP fit iterations")
     ap.add_argument("--max-full-points", type=int, default=300)
     ap.add_argument("--n-inducing", type=int, default=300)
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="quadcopter parameter override, e.g. reward_width=1.0 (repeatable)")
     ap.add_argument("--reference-seeds", type=int, default=10)
     ap.add_argument("--out", default="results/quadcopter_pilco")
     ap.add_argument("--quick", action="store_true", help="CI size (no success claim)")
@@ -134,9 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         args.out = args.out + "_quick"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    steps = args.episode_steps or models.load("quadcopter").episode_steps
+    overrides = plant_overrides(args)
+    steps = args.episode_steps or models.load("quadcopter", **overrides).episode_steps
     ref = reference_reward("quadcopter", seeds=range(args.reference_seeds),
-                           episode_steps=steps)
+                           **{**overrides, "episode_steps": steps})
     print(f"autopilot reference reward over {args.reference_seeds} seeds: {ref.mean():.2f} "
           f"(min {ref.min():.2f}, max {ref.max():.2f}) of {steps}", flush=True)
     results = []

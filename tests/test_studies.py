@@ -130,10 +130,13 @@ def test_prototype_error_cartpole_runs_for_one_seed():
     assert res.stdout.count("| prototypes ") == 6 and "| source rows as they are" in res.stdout
 
 
-def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(tmp_path):
+@pytest.mark.parametrize("init", [[], ["--init", "autopilot", "--policy", "linear"]],
+                         ids=["random", "autopilot-clone"])
+def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(tmp_path,
+                                                                                init):
     out = tmp_path / "quad"
     cmd = [sys.executable, str(ROOT / "studies" / "quadcopter_pilco.py"), "--quick",
-           "--out", str(out)]
+           "--out", str(out), *init]
     env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -147,6 +150,11 @@ def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(t
     assert src["inducing"].shape == (5, src["inputs"].shape[1])
     assert src["inputs"].shape[0] == 18 and src["theta"].ndim == 1
     assert "autopilot reference reward" in proc.stdout and "| seed |" in proc.stdout
+    if init:   # the first episode flies the autopilot's clone, not random actions
+        assert result["episodes"][0]["kind"] == "given-policy"
+        assert result["imitation"]["flights"] > 0 and "autopilot clone" in proc.stdout
+    else:
+        assert result["episodes"][0]["kind"] == "random" and result["imitation"] is None
     from tk_casadi.transfer import load_source
 
     art = load_source(done / "seed_0_source")  # the artefact a transfer run reads

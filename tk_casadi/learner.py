@@ -30,13 +30,14 @@ from tk_casadi.gp import (
     fit_sparse_gp,
 )
 from tk_casadi.plant import Plant
-from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
+from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy, fit_to_demonstrations
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions
 from tk_casadi.validation import Fields, check_int
 
 __all__ = [
     "EpisodeRecord",
+    "Imitation",
     "Learner",
     "LearnerOptions",
     "LearningLog",
@@ -206,6 +207,33 @@ class EpisodeRecord:
     search_trace: list[np.ndarray] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Imitation:
+    """Result of :meth:`Learner.imitate`: a first policy cloned from an expert.
+
+    Attributes
+    ----------
+    theta : (n_params,) the cloned policy's parameters (pass as ``Learner.run(theta0=...)``)
+    rounds : per fitting round: ``states`` (demonstrated states so far), ``error`` (mean
+        squared normalised action error), ``status`` (IPOPT), ``seconds`` and
+        ``clone_rewards`` (rewards of the clone's ``clone_flights`` flights after the fit)
+    expert_rewards : rewards of the expert's demonstration flights (with action noise)
+    flights : episodes flown on the plant in all (expert and clone); none of them is
+        training data of the learner's dynamics model
+    seconds : wall time
+    """
+
+    theta: np.ndarray
+    rounds: list[dict]
+    expert_rewards: list[float]
+    flights: int
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {"rounds": self.rounds, "expert_rewards": self.expert_rewards,
+                "flights": self.flights, "seconds": self.seconds}
+
+
 @dataclass
 class LearningLog:
     """All episodes of a run, the final policy and the final dynamics model.
@@ -321,6 +349,83 @@ class Learner:
         mz, sz = initial_input_distribution(self.spec, self.plant.initial_mean,
                                             self.plant.initial_cov)
         return self.policy.initial_params(rng, mz, sz)
+
+    def imitate(self, expert: Callable[[np.ndarray], np.ndarray], rng: np.random.Generator,
+                noise: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2), rounds: int = 2,
+                clone_flights: int = 3, max_iter: int = 150, starts: int = 4,
+                start: Callable[[np.ndarray], None] | None = None) -> Imitation:
+        """Clone an expert controller into this learner's policy (DAgger).
+
+        The expert flies one episode per entry of ``noise`` with Gaussian action noise of
+        that fraction of the half action range (so the data cover states off its own
+        path); the policy is fitted to the expert's actions at those states
+        (:func:`~tk_casadi.policy.fit_to_demonstrations`). Each further round flies the
+        clone ``clone_flights`` times, labels the states it visits with the expert's
+        actions (DAgger: Ross, Gordon and Bagnell 2011) and refits from the last
+        parameters. ``rounds`` fits in all.
+
+        This is the jump start of paper section 4 when no source policy exists (an
+        aircraft that learns from scratch crashes first). The flights are not added to the
+        learner's data: :meth:`run` with ``theta0=result.theta`` starts from the clone
+        and learns its model from its own episodes only.
+
+        Parameters
+        ----------
+        expert : ``x -> u`` on the plant's state (e.g. ``Autopilot(plant).action``)
+        rng : numpy Generator (initial states, action noise, the fit's start)
+        noise, rounds, clone_flights, max_iter : see above
+        starts : starts of the first fit (:func:`~tk_casadi.policy.fit_to_demonstrations`);
+            later rounds start from the previous fit
+        start : optional ``x0 -> None`` called at the start of every flight (e.g.
+            ``Autopilot.start``, which records the take-off spot)
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("imitate needs a numpy.random.Generator")
+        check_int(rounds, "imitate.rounds", minimum=1)
+        check_int(clone_flights, "imitate.clone_flights", minimum=1)
+        noise = tuple(float(v) for v in noise)
+        if not noise or any(not np.isfinite(v) or v < 0 for v in noise):
+            raise DataError(f"imitate.noise must be non-negative fractions, got {noise}")
+        plant, t_start = self.plant, time.perf_counter()
+        half = (np.asarray(plant.action_high) - np.asarray(plant.action_low)) / 2
+
+        def fly(controller, sigma):
+            x = plant.reset(rng)
+            if start is not None:
+                start(x)
+            states, total = [], 0.0
+            for _ in range(self.steps):
+                states.append(x)
+                u = controller(x)
+                if sigma > 0:
+                    u = u + sigma * half * rng.standard_normal(half.size)
+                x = plant.step(plant.clip_action(u))
+                total += float(plant.reward(x))
+            return np.array(states), total
+
+        flown = [fly(expert, sigma) for sigma in noise]
+        states = np.concatenate([f[0] for f in flown])
+        expert_rewards = [f[1] for f in flown]
+        flights, theta, history = len(noise), None, []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            if history:   # DAgger: the clone's own states, labelled by the expert
+                visited = [fly(self._controller(theta), 0.0) for _ in range(clone_flights)]
+                flights += clone_flights
+                history[-1]["clone_rewards"] = [v[1] for v in visited]
+                states = np.concatenate([states] + [v[0] for v in visited])
+            labels = np.array([plant.clip_action(expert(x)) for x in states])
+            fit = fit_to_demonstrations(self.policy, augmented_inputs(self.spec, states),
+                                        labels, theta0=theta, rng=rng, max_iter=max_iter,
+                                        starts=starts)
+            theta = fit.theta
+            history.append({"states": int(states.shape[0]), "error": fit.error,
+                            "status": fit.status, "seconds": time.perf_counter() - t0})
+        clone = [fly(self._controller(theta), 0.0)[1] for _ in range(clone_flights)]
+        flights += clone_flights
+        history[-1]["clone_rewards"] = clone
+        return Imitation(theta=theta, rounds=history, expert_rewards=expert_rewards,
+                         flights=flights, seconds=time.perf_counter() - t_start)
 
     def _controller(self, theta):
         def act(x):

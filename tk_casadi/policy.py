@@ -21,7 +21,8 @@ from tk_casadi.gp.moment_matching import gp_moments_graph
 from tk_casadi.moments import squash_moments_graph
 from tk_casadi.validation import check_int, check_real
 
-__all__ = ["LinearPolicy", "LinearPolicyParams", "Policy", "RBFPolicy", "RBFPolicyParams"]
+__all__ = ["DemonstrationFit", "LinearPolicy", "LinearPolicyParams", "Policy", "RBFPolicy",
+           "RBFPolicyParams", "fit_to_demonstrations"]
 
 #: congp fixes the RBF network's signal std to 1 and its noise std to 0.01.
 _RBF_LOG_SIGNAL = 0.0
@@ -320,3 +321,148 @@ class LinearPolicy(Policy):
     def _unsquashed_action(self, theta, x):
         W, b = self._split(theta)
         return ca.mtimes(W, x) + b
+
+
+# ------------------------------------------------------------------ demonstrations
+@dataclass(frozen=True)
+class DemonstrationFit:
+    """Result of :func:`fit_to_demonstrations`.
+
+    Attributes
+    ----------
+    theta : (n_params,) fitted flat parameters
+    error : float, mean over samples of ``sum_f ((u_f - u*_f) / u_max_f)^2`` at ``theta``
+    initial_error : float, the same at the starting parameters
+    status : str, IPOPT's return status
+    iterations : int
+    """
+
+    theta: np.ndarray
+    error: float
+    initial_error: float
+    status: str
+    iterations: int
+
+
+def _unsquash(v: np.ndarray) -> np.ndarray:
+    """Inverse of ``(9 sin a + sin 3a) / 8`` on ``[-pi/2, pi/2]`` (``v`` clipped to [-1, 1])."""
+    grid = np.linspace(-np.pi / 2, np.pi / 2, 4001)
+    return np.interp(np.clip(v, -1.0, 1.0), (9 * np.sin(grid) + np.sin(3 * grid)) / 8, grid)
+
+
+def _demonstration_start(policy: Policy, inputs: np.ndarray, actions: np.ndarray,
+                         rng: np.random.Generator) -> np.ndarray:
+    """A least-squares start for :func:`fit_to_demonstrations`.
+
+    The demonstrated actions are unsquashed (``a* = squash^-1((u - u_offset) / u_max)``),
+    so that with the nonlinear parameters fixed the unsquashed action is linear in the
+    rest. Linear policy: ``W, b`` by least squares. RBF policy: centres by k-means on the
+    standardised inputs (SciPy ``kmeans2``, ``++`` start), length-scales 3x the input
+    std, then the weights ``beta`` by ridge least squares and the pseudo targets
+    ``y = (K + 0.01^2 I) beta``.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    A = _unsquash((actions - policy.u_offset) / policy.u_max)
+    n = inputs.shape[0]
+    if isinstance(policy, LinearPolicy):
+        Phi = np.hstack([inputs, np.ones((n, 1))])
+        coef = np.linalg.lstsq(Phi, A, rcond=None)[0]
+        return policy.flatten(LinearPolicyParams(W=coef[:-1].T, b=coef[-1]))
+    if not isinstance(policy, RBFPolicy):
+        return np.zeros(policy.n_params)
+    mu, sd = inputs.mean(axis=0), np.maximum(inputs.std(axis=0), 1e-3)
+    N = policy.n_basis
+    if n >= N:
+        seed = int(rng.integers(2**31 - 1))
+        centres, _ = kmeans2((inputs - mu) / sd, N, minit="++", seed=seed)
+        centres = centres * sd + mu
+    else:
+        centres = inputs[rng.choice(n, size=N, replace=True)]
+    lo, hi = policy._ll_bounds
+    ell = np.clip(np.log(3.0 * sd), lo, hi)
+    sq = (((inputs[:, None, :] - centres[None, :, :]) / np.exp(ell)) ** 2).sum(axis=2)
+    Phi = np.exp(-0.5 * sq)                                            # (n, N)
+    sqc = (((centres[:, None, :] - centres[None, :, :]) / np.exp(ell)) ** 2).sum(axis=2)
+    K = np.exp(-0.5 * sqc) + np.exp(2 * _RBF_LOG_NOISE) * np.eye(N)
+    ridge = 1e-6 * n
+    beta = np.linalg.solve(Phi.T @ Phi + ridge * np.eye(N), Phi.T @ A)  # (N, F)
+    return policy.flatten(RBFPolicyParams(
+        inputs=centres, targets=K @ beta,
+        log_lengthscales=np.repeat(ell[:, None], policy.action_dim, axis=1)))
+
+
+def fit_to_demonstrations(policy: Policy, inputs, actions, theta0=None,
+                          rng: np.random.Generator | None = None,
+                          max_iter: int = 150, starts: int = 1) -> DemonstrationFit:
+    """Fit a policy's squashed action to demonstrated actions by least squares (IPOPT).
+
+    Minimises ``mean_i sum_f ((pi_theta(z_i)_f - u_if) / u_max_f)^2`` over the flat
+    parameters within :meth:`Policy.bounds`, with a limited-memory Hessian; the objective
+    is the policy's own :meth:`Policy.action_function` mapped over the samples, so the
+    fitted policy is exactly the one the search and the rollout use. This is behaviour
+    cloning: it gives a first policy that already flies (the jump start of paper section
+    4), which PILCO then improves on the learned model.
+
+    Parameters
+    ----------
+    policy : Policy
+    inputs : (n, d) policy inputs (``augmented_inputs`` of the demonstrated states)
+    actions : (n, F) demonstrated actions, inside the policy's action bounds
+    theta0 : optional starting parameters (default: a least-squares start, see
+        :func:`_demonstration_start`)
+    rng : numpy Generator for the default start's centres (default: seed 0)
+    max_iter : IPOPT iteration limit
+    starts : without ``theta0``, how many least-squares starts (k-means drawn anew each
+        time) are optimised; the lowest error wins. The objective has many poor local
+        minima (a 10-RBF clone of the quadcopter autopilot ended between 0.014 and 0.098
+        from three starts), so a few starts pay.
+
+    Raises
+    ------
+    DataError
+        On wrong shapes, fewer than two samples, or non-finite entries.
+    """
+    Z = np.asarray(inputs, dtype=float)
+    U = np.asarray(actions, dtype=float)
+    if Z.ndim != 2 or Z.shape[1] != policy.input_dim:
+        raise DataError(f"inputs must have shape (n, {policy.input_dim}), got {Z.shape}")
+    if U.shape != (Z.shape[0], policy.action_dim):
+        raise DataError(f"actions must have shape ({Z.shape[0]}, {policy.action_dim}), "
+                        f"got {U.shape}")
+    if Z.shape[0] < 2:
+        raise DataError("fit_to_demonstrations needs at least two samples")
+    if not (np.all(np.isfinite(Z)) and np.all(np.isfinite(U))):
+        raise DataError("demonstrations contain NaN or Inf entries")
+    check_int(max_iter, "fit_to_demonstrations.max_iter", minimum=1)
+    check_int(starts, "fit_to_demonstrations.starts", minimum=1)
+    if theta0 is None:
+        rng = rng or np.random.default_rng(0)
+        candidates = [_demonstration_start(policy, Z, U, rng) for _ in range(starts)]
+    else:
+        candidates = [np.asarray(theta0, dtype=float).reshape(-1)]
+    for c in candidates:
+        policy._check_theta(c)
+    th = ca.MX.sym("theta", policy.n_params)
+    pred = policy.action_function().map(Z.shape[0])(th, ca.DM(Z.T))
+    err = (pred - ca.DM(U.T)) / ca.DM(policy.u_max)
+    objective = ca.sumsqr(err) / Z.shape[0]
+    solver = ca.nlpsol("demonstration_fit", "ipopt", {"x": th, "f": objective},
+                       {"ipopt.max_iter": int(max_iter), "ipopt.print_level": 0,
+                        "ipopt.sb": "yes", "print_time": False,
+                        "ipopt.hessian_approximation": "limited-memory"})
+    lb, ub = policy.bounds()
+    f_obj = ca.Function("demonstration_error", [th], [objective])
+    best = None
+    for theta0 in candidates:
+        sol = solver(x0=theta0, lbx=lb, ubx=ub)
+        stats = solver.stats()
+        fit = DemonstrationFit(theta=np.asarray(sol["x"], dtype=float).reshape(-1),
+                               error=float(sol["f"]), initial_error=float(f_obj(theta0)),
+                               status=str(stats["return_status"]),
+                               iterations=int(stats.get("iter_count", 0)))
+        if np.isfinite(fit.error) and (best is None or fit.error < best.error):
+            best = fit
+    if best is None:
+        raise DataError("fit_to_demonstrations: every start ended with a non-finite error")
+    return best

@@ -224,3 +224,25 @@ def test_bad_options_name_the_field(field, value):
 def test_run_needs_a_generator(plant):
     with pytest.raises(TypeError, match="Generator"):
         Learner(plant, LearnerOptions(**SMALL)).run(0)
+
+
+def test_imitate_clones_the_quadcopter_autopilot_into_a_linear_policy():
+    """DAgger on the LQR autopilot: the linear clone flies as well as the autopilot."""
+    import models
+    from models.autopilot import Autopilot, reference_reward
+
+    plant = models.load("quadcopter", episode_steps=30)
+    learner = Learner(plant, LearnerOptions(policy="linear"))
+    pilot = Autopilot(plant)
+    im = learner.imitate(pilot.action, np.random.default_rng(0), rounds=2,
+                         clone_flights=2, start=pilot.start)
+    assert [r["states"] for r in im.rounds] == [4 * 30, 4 * 30 + 2 * 30]
+    assert im.flights == 4 + 2 + 2 and len(im.expert_rewards) == 4
+    assert im.rounds[-1]["error"] < 0.02
+    reference = reference_reward("quadcopter", seeds=range(2), episode_steps=30).mean()
+    assert min(im.rounds[-1]["clone_rewards"]) > 0.95 * reference
+    assert set(im.to_dict()) == {"rounds", "expert_rewards", "flights", "seconds"}
+    from tk_casadi.errors import DataError
+
+    with pytest.raises(DataError, match="noise"):
+        learner.imitate(pilot.action, np.random.default_rng(0), noise=(-0.1,))

@@ -267,3 +267,60 @@ def test_wrong_action_input_length_is_rejected(kind):
     policy, theta = make_policy(kind, seed=91)
     with pytest.raises(ValueError, match=f"{policy.input_dim} entries"):
         policy.action(theta, np.zeros(policy.input_dim + 1))
+
+
+# ------------------------------------------------------------------ demonstrations
+def test_unsquash_inverts_the_sine_squashing():
+    from tk_casadi.policy import _unsquash
+
+    a = np.linspace(-np.pi / 2, np.pi / 2, 301)
+    v = (9 * np.sin(a) + np.sin(3 * a)) / 8
+    np.testing.assert_allclose(_unsquash(v), a, atol=2e-3)   # flat ends: a moves, v barely
+    np.testing.assert_allclose((9 * np.sin(_unsquash(v)) + np.sin(3 * _unsquash(v))) / 8, v,
+                               atol=1e-6)
+
+
+def test_linear_policy_recovers_actions_made_by_a_linear_policy():
+    from tk_casadi.policy import fit_to_demonstrations
+
+    rng = np.random.default_rng(0)
+    pol = LinearPolicy.for_bounds(3, [0.0, -2.0], [1.0, 2.0])
+    true = pol.flatten(LinearPolicyParams(W=0.4 * rng.standard_normal((2, 3)),
+                                          b=np.array([0.1, -0.2])))
+    Z = rng.standard_normal((80, 3))
+    U = np.array([pol.action(true, z) for z in Z])
+    fit = fit_to_demonstrations(pol, Z, U)
+    assert fit.error < 1e-10 and fit.initial_error < 1e-10   # the least-squares start is exact
+    held_out = rng.standard_normal((20, 3))
+    for z in held_out:
+        np.testing.assert_allclose(pol.action(fit.theta, z), pol.action(true, z), atol=1e-5)
+
+
+def test_rbf_fit_lowers_the_error_and_reproduces_an_rbf_teacher():
+    from tk_casadi.policy import fit_to_demonstrations
+
+    rng = np.random.default_rng(1)
+    pol = RBFPolicy.for_bounds(2, [-1.0], [1.0], n_basis=4)
+    teacher = pol.initial_params(rng, np.zeros(2), np.eye(2))
+    Z = rng.uniform(-2, 2, size=(120, 2))
+    U = np.array([pol.action(teacher, z) for z in Z])
+    fit = fit_to_demonstrations(pol, Z, U, rng=np.random.default_rng(2), starts=3,
+                                max_iter=300)
+    assert fit.error < fit.initial_error
+    pred = np.array([pol.action(fit.theta, z) for z in Z])
+    assert fit.error == pytest.approx(float(((pred - U) ** 2).sum(axis=1).mean()), rel=1e-6)
+    assert fit.error < 0.05 * float((U ** 2).sum(axis=1).mean())
+
+
+@pytest.mark.parametrize("Z, U, match", [
+    (np.ones((5, 2)), np.zeros((5, 1)), "inputs must have shape"),
+    (np.ones((5, 3)), np.zeros((4, 1)), "actions must have shape"),
+    (np.ones((1, 3)), np.zeros((1, 1)), "at least two"),
+    (np.full((5, 3), np.nan), np.zeros((5, 1)), "NaN"),
+])
+def test_fit_to_demonstrations_rejects_bad_data(Z, U, match):
+    from tk_casadi.errors import DataError
+    from tk_casadi.policy import fit_to_demonstrations
+
+    with pytest.raises(DataError, match=match):
+        fit_to_demonstrations(LinearPolicy(3, [1.0]), Z, U)

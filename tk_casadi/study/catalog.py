@@ -119,15 +119,20 @@ def mountain_car(quick: bool = False) -> StudyConfig:
 
 def helicopter(quick: bool = False) -> StudyConfig:
     """Table 3: quadcopter -> helicopter, with the LQR autopilot as the reference row."""
-    source = LearnedSource(seed=0, random_episodes=1, episodes=29, n_basis=10, max_iter=60)
+    source = LearnedSource(seed=0, random_episodes=1, episodes=29, n_basis=10, max_iter=60,
+                           policy="linear", init="autopilot")
     cfg = StudyConfig(
         name="helicopter", plant="quadcopter", source=source,
         targets=(Target("helicopter", "helicopter", {}, "helicopter"),),
         episodes=24, reference="autopilot", paper=PAPER_TABLE_3, paper_table="Table 3",
-        notes=("source learned first: PILCO from scratch on the quadcopter, 1 random + 29 "
-               "controlled episodes of 50 steps, so m = 1500 and n = 50 as in the paper",
-               "10 RBFs, horizon = the 50-step episode, 60 IPOPT iterations per search "
-               "(the paper gives neither); 25 target episodes per run (its T reaches 24)",
+        notes=("source learned first: PILCO on the quadcopter from a linear clone of the "
+               "LQR autopilot (Learner.imitate: noisy autopilot flights, one DAgger round; "
+               "the paper's jump start, section 4; from random actions PILCO never reaches "
+               "the 0.25 m reward), 1 clone + 29 controlled episodes of 50 steps, so "
+               "m = 1500 and n = 50 as in the paper",
+               "linear policy (PILCO's conlin; 10 RBFs cloned the autopilot unreliably), "
+               "horizon = the 50-step episode, 60 IPOPT iterations per search (the paper "
+               "gives neither); 25 target episodes per run (its T reaches 24)",
                "reference row: our LQR autopilot (models.autopilot) in place of V-REP's, "
                "one episode per seed",
                "training sets above 300 rows need the sparse (FITC) GP; without it every "
@@ -135,7 +140,7 @@ def helicopter(quick: bool = False) -> StudyConfig:
     if quick:
         cfg = dataclasses.replace(cfg, source=LearnedSource(
             seed=0, random_episodes=1, episodes=1, n_basis=3, max_iter=3, horizon=10,
-            episode_steps=10, gp_max_iter=20))
+            episode_steps=10, gp_max_iter=20, policy="linear", init="autopilot"))
         # 12 GPs on 19 inputs: one learned episode and short GP fits keep it under a minute
         return _quick(cfg, m=None, episodes=1, gp_max_iter=20)
     return cfg

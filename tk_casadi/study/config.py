@@ -92,6 +92,15 @@ class LearnedSource:
     episode_steps : int or None, steps per episode (default: the plant's)
     gp_max_iter : int or None, iterations of each GP hyper-parameter fit (None: the
         default of :class:`~tk_casadi.gp.GPFitOptions`); the targets inherit it
+    policy : ``"rbf"`` (paper eq. 8) or ``"linear"`` (PILCO's ``conlin``); the targets
+        use the same policy class
+    init : ``"random"`` (PILCO: random actions first) or ``"autopilot"`` (the first
+        policy is a clone of the LQR autopilot of :mod:`models.autopilot`, see
+        :meth:`~tk_casadi.learner.Learner.imitate`; aircraft only; ``random_episodes``
+        is then unused)
+    n_inducing : int or None, inducing inputs of the sparse GP above 300 training rows
+        (None: :class:`~tk_casadi.learner.LearnerOptions`' default, 300); the targets
+        inherit it
     """
 
     params: dict = field(default_factory=dict)
@@ -103,20 +112,29 @@ class LearnedSource:
     horizon: int | None = None
     episode_steps: int | None = None
     gp_max_iter: int | None = None
+    policy: str = "rbf"
+    init: str = "random"
+    n_inducing: int | None = None
 
     def __post_init__(self) -> None:
         f = Fields(self)
         _params(f, "params")
         f.integer("seed", minimum=0)
         f.integer("episodes", "random_episodes", "n_basis", "max_iter", minimum=1)
-        f.integer("horizon", "episode_steps", "gp_max_iter", minimum=1, optional=True)
+        f.integer("horizon", "episode_steps", "gp_max_iter", "n_inducing", minimum=1,
+                  optional=True)
+        f.require(self.policy in ("rbf", "linear"),
+                  f"must be 'rbf' or 'linear', got {self.policy!r}", field="policy")
+        f.require(self.init in ("random", "autopilot"),
+                  f"must be 'random' or 'autopilot', got {self.init!r}", field="init")
 
     def options_kwargs(self) -> dict:
         """Keyword arguments of :func:`~tk_casadi.transfer.runner.source_options`, and
-        ``gp_max_iter``."""
+        ``gp_max_iter`` and ``init``."""
         return {"episodes": self.episodes, "random_episodes": self.random_episodes,
                 "n_basis": self.n_basis, "max_iter": self.max_iter, "horizon": self.horizon,
-                "episode_steps": self.episode_steps, "gp_max_iter": self.gp_max_iter}
+                "episode_steps": self.episode_steps, "gp_max_iter": self.gp_max_iter,
+                "policy": self.policy, "n_inducing": self.n_inducing, "init": self.init}
 
 
 @dataclass(frozen=True)

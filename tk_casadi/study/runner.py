@@ -216,9 +216,12 @@ def _learned_source(config: StudyConfig, out: Path, executor, progress_channel, 
             log(f"source: {directory} not reused ({exc}); learning it again")
     job = SourceJob(key="source", plant=config.plant, params=dict(spec.params),
                     seed=spec.seed, options=spec.options_kwargs(), progress=progress_channel)
+    first = ("1 episode of the autopilot's clone" if spec.init == "autopilot"
+             else f"{spec.random_episodes} random")
+    policy = f"{spec.n_basis} RBFs" if spec.policy == "rbf" else "linear policy"
     log(f"source: learning it first on {config.plant} (seed {spec.seed}, "
-        f"{spec.random_episodes} random + {spec.episodes} controlled episodes, "
-        f"{spec.n_basis} RBFs, {spec.max_iter} IPOPT iterations)")
+        f"{first} + {spec.episodes} controlled episodes, {policy}, "
+        f"{spec.max_iter} IPOPT iterations)")
     box: dict = {}
 
     def on_error(job, exc):

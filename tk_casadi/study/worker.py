@@ -158,12 +158,20 @@ def _source(job: SourceJob):
     plant = models.load(job.plant, **job.params)
     kw = dict(job.options)
     gp_max_iter = kw.pop("gp_max_iter", None)
+    init = kw.pop("init", "random")
     opts = source_options(**kw)
     if gp_max_iter is not None:
         opts = dataclasses.replace(opts, gp=dataclasses.replace(opts.gp, max_iter=gp_max_iter))
-    total = opts.initial_episodes + opts.episodes
+    expert = expert_start = None
+    if init == "autopilot":
+        from models.autopilot import Autopilot
+
+        pilot = Autopilot(plant)
+        expert, expert_start = pilot.action, pilot.start
+    total = (1 if expert is not None else opts.initial_episodes) + opts.episodes
     t0 = time.perf_counter()
-    log = run_source(plant, opts, job.seed, on_episode=_episode_callback(job, total))
+    log = run_source(plant, opts, job.seed, on_episode=_episode_callback(job, total),
+                     expert=expert, expert_start=expert_start)
     return {"artifact": source_from_log(log, seed=job.seed),
             "wall_seconds": time.perf_counter() - t0, "worker": _worker_info()}
 

@@ -33,18 +33,37 @@ NO_WALL_LIMIT = 1e9
 
 def source_options(episodes: int = 6, random_episodes: int = 1, n_basis: int = 50,
                    max_iter: int = 100, horizon: int | None = None,
-                   episode_steps: int | None = None) -> LearnerOptions:
-    """Learner settings of a reproducible source run (iteration budgets only)."""
+                   episode_steps: int | None = None, policy: str = "rbf",
+                   n_inducing: int | None = None) -> LearnerOptions:
+    """Learner settings of a reproducible source run (iteration budgets only).
+
+    ``policy`` is ``"rbf"`` or ``"linear"``; ``n_inducing`` the sparse GP's inducing
+    inputs above 300 training rows (None: :class:`LearnerOptions`' default).
+    """
+    extra = {} if n_inducing is None else {"n_inducing": n_inducing}
     return LearnerOptions(episodes=episodes, initial_episodes=random_episodes,
                           n_basis=n_basis, horizon=horizon, episode_steps=episode_steps,
-                          gp=GPFitOptions(),
-                          search=SearchOptions(max_iter=max_iter, max_wall_time=NO_WALL_LIMIT))
+                          policy=policy, gp=GPFitOptions(),
+                          search=SearchOptions(max_iter=max_iter, max_wall_time=NO_WALL_LIMIT),
+                          **extra)
 
 
 def run_source(plant, options: LearnerOptions, seed: int,
-               on_episode: Callable[[EpisodeRecord], None] | None = None) -> LearningLog:
-    """PILCO from scratch on the source plant, seeded (a source artefact's run)."""
-    return Learner(plant, options, on_episode=on_episode).run(np.random.default_rng(seed))
+               on_episode: Callable[[EpisodeRecord], None] | None = None,
+               expert: Callable[[np.ndarray], np.ndarray] | None = None,
+               expert_start: Callable[[np.ndarray], None] | None = None) -> LearningLog:
+    """PILCO on the source plant, seeded (a source artefact's run).
+
+    From scratch (a random episode first), or, with ``expert``, from a clone of it
+    (:meth:`Learner.imitate` with its defaults and the generator ``[seed, 2]``): the
+    jump start the paper gives its aircraft, whose first episode flies the clone.
+    """
+    learner = Learner(plant, options, on_episode=on_episode)
+    theta0 = None
+    if expert is not None:
+        theta0 = learner.imitate(expert, np.random.default_rng([seed, 2]),
+                                 start=expert_start).theta
+    return learner.run(np.random.default_rng(seed), theta0=theta0)
 
 
 def check_compatible(plant, source: SourceArtifact, horizon: int | None = None) -> None:
