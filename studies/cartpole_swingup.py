@@ -276,6 +276,9 @@ def config_from_args(args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tk_casadi.cli.common import limit_blas_threads
+
+    limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10, help="run seeds 0 .. SEEDS-1")
     ap.add_argument("--episodes", type=int, default=4, help="controlled episodes")

@@ -56,6 +56,9 @@ def score(pred: np.ndarray, truth: np.ndarray, scale: np.ndarray) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tk_casadi.cli.common import limit_blas_threads
+
+    limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--factor", type=float, default=2.0)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])

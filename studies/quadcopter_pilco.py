@@ -127,6 +127,9 @@ def run_seed(seed: int, args, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tk_casadi.cli.common import limit_blas_threads
+
+    limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--first-seed", type=int, default=0)

@@ -36,23 +36,28 @@
 #    beside the autopilot's reward.
 #
 # **Sizes, honestly.** `--quick` (or `TK_CASADI_QUICK=1`, what the test suite runs) uses
-# 6-step episodes and horizon, 3 RBFs, 3 IPOPT iterations and a sparse GP with 5 inducing
-# inputs above 8 points: it exercises every piece, including the switch to the sparse GP,
-# in under a minute, and learns nothing. The full size is the paper's: a source of 1 + 29
-# episodes of 50 steps (m = 1500), 10 RBFs, 60 IPOPT iterations per search, FITC with
-# 200 inducing inputs above 300 points, then 1 + 10 helicopter episodes. That is **many
-# hours on one core**, not a tutorial's minutes: at the helicopter's size one IPOPT
-# iteration of the policy search took about 13 s on this project's shared 2-core test
-# machine (`python -m benchmarks.bench_sparse`, FITC with 200 inducing inputs), so one
-# 60-iteration search takes up to 13 minutes, the two runs make 39 searches, and
-# Trapper Keeper fits full GPs on up to 1500 source rows on top: most of a day on one
-# core. That is an estimate from those measurements; the full size was not run for this
-# page. Set `TK_CASADI_QUAD_SOURCE=DIR` to reuse a quadcopter source artefact
-# written by an earlier run (section 3 writes one) instead of learning it again.
+# 6-step episodes and horizon, 3 IPOPT iterations and a sparse GP with 5 inducing inputs
+# above 8 points: it exercises every piece, including the switch to the sparse GP, in
+# under a minute, and learns nothing. The full size is a third of the paper's source:
+# 1 + 9 quadcopter episodes of 50 steps (m = 500 where the paper has 1500), 60 IPOPT
+# iterations per search, FITC with 100 inducing inputs above 300 points, then 1 + 10
+# helicopter episodes: about an hour on one core. The same source is what
+# `python studies/quadcopter_pilco.py --policy linear --init autopilot --episodes 9
+# --n-inducing 100` writes; set `TK_CASADI_QUAD_SOURCE=DIR` to reuse such a source
+# artefact (its `seed_0_source` folder) instead of learning it again here.
+#
+# **The jump start.** PILCO from random actions does not learn this task: the aircraft
+# starts about 2 m from the target, where the reward `exp(-d^2 / (2 * 0.25^2))` is about
+# `exp(-34)`, so the predicted return has no slope to climb. The paper starts its aircraft
+# from a transferred policy for the same reason ("learning from scratch will crash the
+# vehicle before learning"). Here the first quadcopter policy is a clone of the LQR
+# autopilot (`Learner.imitate`: noisy autopilot flights, a least-squares fit of the
+# policy's actions, one DAgger round), and PILCO improves it from its own flights. The
+# policy is linear (PILCO's `conlin`): the autopilot is linear in its state error, and a
+# 10-RBF network cloned it unreliably.
 
 # %%
 # %matplotlib inline
-import dataclasses
 import os
 import sys
 import tempfile
@@ -79,16 +84,16 @@ from tk_casadi.transfer import load_source, run_source, run_transfer, save_sourc
 from tk_casadi.transfer.report import rpt_table  # noqa: E402
 
 if QUICK:
-    STEPS, BASIS, MAX_ITER = 6, 3, 3            # episode length = horizon; RBFs; IPOPT
+    STEPS, MAX_ITER = 6, 3                       # episode length = horizon; IPOPT
     SOURCE_EPISODES, TARGET_EPISODES = 2, 2      # controlled episodes after the first
     MAX_FULL, INDUCING, SPARSE_ITER, GP_ITER = 8, 5, 3, 20
     PILOT_SEEDS = 2
     # budgets this small never converge: hide the GP fits' warnings that say so (quick only)
     warnings.simplefilter("ignore", FitWarning)
 else:
-    STEPS, BASIS, MAX_ITER = 50, 10, 60
-    SOURCE_EPISODES, TARGET_EPISODES = 29, 10    # source: 30 x 50 = 1500 transitions
-    MAX_FULL, INDUCING, SPARSE_ITER, GP_ITER = 300, 200, 30, 200
+    STEPS, MAX_ITER = 50, 60
+    SOURCE_EPISODES, TARGET_EPISODES = 9, 10     # source: 10 x 50 = 500 transitions
+    MAX_FULL, INDUCING, SPARSE_ITER, GP_ITER = 300, 100, 50, 200
     PILOT_SEEDS = 10
 SEED = 0
 t_start = time.perf_counter()
@@ -181,13 +186,15 @@ plt.show()
 # `LearnerOptions.max_full_points` is the largest training set fitted with the full GP;
 # above it the learner fits a FITC sparse GP with `n_inducing` inducing inputs (chosen by
 # k-means, then optimised jointly with the hyper-parameters on the FITC likelihood).
-# The same options serve the source and the target run, so both get the same budgets.
+# `run_source(..., expert=...)` clones the expert first (the jump start above) and flies
+# the clone as the first episode. The source artefact stores these options, and the
+# target run below takes its own from it, so both get the same budgets.
 
 # %%
 options = LearnerOptions(
-    episodes=SOURCE_EPISODES, n_basis=BASIS, horizon=STEPS, episode_steps=STEPS,
+    episodes=SOURCE_EPISODES, policy="linear", horizon=STEPS, episode_steps=STEPS,
     gp=GPFitOptions(max_iter=GP_ITER),
-    search=SearchOptions(max_iter=MAX_ITER, max_wall_time=1e9),  # iteration budgets only
+    search=SearchOptions(max_iter=MAX_ITER, max_wall_time=300.0),
     max_full_points=MAX_FULL, n_inducing=INDUCING,
     sparse_gp=SparseGPFitOptions(max_iter=SPARSE_ITER))
 
@@ -206,7 +213,9 @@ if reuse:
     src_dir = Path(reuse)
     print(f"reusing the source artefact {src_dir}")
 else:
-    log = run_source(quad, options, SEED, on_episode=progress("quadcopter"))
+    quad_pilot = Autopilot(quad)
+    log = run_source(quad, options, SEED, on_episode=progress("quadcopter"),
+                     expert=quad_pilot.action, expert_start=quad_pilot.start)
     src_dir = OUT / "quadcopter_source"
     save_source(log, src_dir, seed=SEED)
     kind = type(log.model).__name__
@@ -226,8 +235,8 @@ print(f"source artefact: {source.m} transitions, rewards "
 # is a sparse GP. The first episode flies the quadcopter's policy on the helicopter.
 
 # %%
-heli_run = dataclasses.replace(options, episodes=TARGET_EPISODES)
-run = run_transfer(heli, source, "tk_simple", TARGET_EPISODES, SEED, options=heli_run,
+# the source's settings with TARGET_EPISODES episodes (and no wall-time stop)
+run = run_transfer(heli, source, "tk_simple", TARGET_EPISODES, SEED,
                    on_episode=progress("helicopter"))
 target_model = run.log.model
 print(f"final target model: {type(target_model).__name__} on {target_model.n_points} points"
@@ -265,7 +274,8 @@ seconds = time.perf_counter() - t_start
 write_json_atomic(OUT / "quadcopter_helicopter.json", {
     "quick": QUICK, "seconds": seconds, "reference": reference,
     "dynamics_difference": dict(zip(quad.state_names, rel.tolist(), strict=True)),
-    "source_m": source.m, "max_full_points": MAX_FULL, "n_inducing": INDUCING,
+    "source_m": source.m, "source_rewards": source.episode_rewards.tolist(),
+    "max_full_points": MAX_FULL, "n_inducing": INDUCING,
     "target_model": type(target_model).__name__,
     "target_model_inducing": getattr(target_model, "n_inducing", None),
     "target_model_points": target_model.n_points, "run": run.to_dict()})

@@ -166,3 +166,24 @@ def test_transfer_outputs_are_strict_json(tmp_path):
                  "--out", str(out)]) == 0
     run = _strict(out)
     assert run["episodes"][0]["predicted_return"] is None
+
+
+def test_limit_blas_threads_sets_one_thread_unless_the_user_sized_the_pools():
+    """Run in a fresh process: the limit is process-wide."""
+    import subprocess
+    import sys
+
+    code = ("import numpy, os; from threadpoolctl import threadpool_info; "
+            "from tk_casadi.cli.common import limit_blas_threads; "
+            "r = limit_blas_threads(); "
+            "n = [i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas']; "
+            "print(r, n, os.environ.get('OPENBLAS_NUM_THREADS'))")
+    env = {k: v for k, v in __import__("os").environ.items()
+           if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, check=True).stdout.split()
+    assert out[0] == "1" and out[-1] == "1" and "1]" in out[-2]
+    env["OMP_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, check=True).stdout.split()
+    assert out[0] == "None"

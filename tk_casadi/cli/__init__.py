@@ -156,7 +156,9 @@ def main(argv: list[str] | None = None) -> int:
                 **cli_study.add_commands(sub)}
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl" if getattr(args, "video", None) else "disable")
-    from tk_casadi.cli.common import REPORTED_ERRORS
+    from tk_casadi.cli.common import REPORTED_ERRORS, limit_blas_threads
+
+    limit_blas_threads()
 
     try:
         return handlers[args.command](args)

@@ -73,6 +73,31 @@ def _convert(name: str, kind, text: str):
         raise OptionError(f"--param {name}: expected {article} {tname}, got {text!r}") from exc
 
 
+#: the environment variables that size the BLAS/OpenMP thread pools
+BLAS_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_blas_threads() -> int | None:
+    """One BLAS thread in this process, unless the user sized the pools.
+
+    The learner's linear algebra is many small factorisations (n <= ~1500) between
+    single-threaded CasADi evaluations, so BLAS threads gain little and, with other jobs
+    on the cores, cost a lot: measured on the 2-core development machine at load ~3, a
+    4-output GP fit at n = 300 took 13 s with OpenBLAS's default threads and 0.46 s with
+    one. Uses ``threadpoolctl`` (works after NumPy is imported) and leaves the pools
+    alone when any of ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` or
+    ``MKL_NUM_THREADS`` is set. Returns the limit applied (None: none).
+    """
+    if any(os.environ.get(v) for v in BLAS_THREAD_VARS):
+        return None
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+    for var in BLAS_THREAD_VARS:   # worker processes started from here inherit it
+        os.environ[var] = "1"
+    return 1
+
+
 def parse_params(items: Iterable[str] | None, plant: str) -> dict:
     """``["pole_mass=1.0", "episode_steps=5"]`` -> ``{"pole_mass": 1.0, "episode_steps": 5}``.
 

@@ -79,8 +79,9 @@ def _cmd_study(args) -> int:
 def main_for(name: str, argv: list[str] | None = None) -> int:
     """Entry point of ``studies/<name>.py``: ``tk-casadi study <name>`` with the same
     options."""
-    from tk_casadi.cli.common import REPORTED_ERRORS
+    from tk_casadi.cli.common import REPORTED_ERRORS, limit_blas_threads
 
+    limit_blas_threads()
     p = argparse.ArgumentParser(prog=f"studies/{name}.py",
                                 description=f"the {name} study (tk-casadi study {name})")
     add_study_arguments(p, with_name=False)
