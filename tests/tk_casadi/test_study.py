@@ -76,6 +76,16 @@ def test_config_refuses_bad_names_with_the_name_in_the_message():
         small_config(seeds=(0, 0))
     with pytest.raises(OptionError, match="exactly one"):
         StoredSource()
+    from tk_casadi.study import LearnedSource
+
+    with pytest.raises(OptionError, match="LearnedSource.policy must be 'rbf' or 'linear'"):
+        LearnedSource(policy="mlp")
+    with pytest.raises(OptionError, match="LearnedSource.init must be 'random' or 'autopilot'"):
+        LearnedSource(init="oracle")
+    with pytest.raises(OptionError, match="n_inducing"):
+        LearnedSource(n_inducing=0)
+    kw = LearnedSource(policy="linear", init="autopilot", n_inducing=50).options_kwargs()
+    assert (kw["policy"], kw["init"], kw["n_inducing"]) == ("linear", "autopilot", 50)
 
 
 # ------------------------------------------------------------------ end to end, resume
