@@ -41,7 +41,9 @@
 # under a minute, and learns nothing. The full size is a third of the paper's source:
 # 1 + 9 quadcopter episodes of 50 steps (m = 500 where the paper has 1500), 60 IPOPT
 # iterations per search, FITC with 100 inducing inputs above 300 points, then 1 + 10
-# helicopter episodes: about an hour on one core. The same source is what
+# helicopter episodes: measured on 2026-12-13 beside another job, 31 min for the source
+# and 21.5 min for the rest of the tutorial (the transfer run ended at R 333.2, P 43.5,
+# T 5 against the autopilot's 34.6; see the transfer notes). The same source is what
 # `python studies/quadcopter_pilco.py --policy linear --init autopilot --episodes 9
 # --n-inducing 100` writes; set `TK_CASADI_QUAD_SOURCE=DIR` to reuse such a source
 # artefact (its `seed_0_source` folder) instead of learning it again here.
