@@ -390,38 +390,43 @@ class Learner:
         half = (np.asarray(plant.action_high) - np.asarray(plant.action_low)) / 2
 
         def fly(controller, sigma):
+            """One flight: visited states, the expert's action at each (labelled in
+            flight, so an expert with internal state sees its own flight) and reward."""
             x = plant.reset(rng)
             if start is not None:
                 start(x)
-            states, total = [], 0.0
+            states, labels, total = [], [], 0.0
             for _ in range(self.steps):
-                states.append(x)
-                u = controller(x)
+                label = plant.clip_action(expert(x))
+                u = label if controller is None else controller(x)
                 if sigma > 0:
                     u = u + sigma * half * rng.standard_normal(half.size)
+                states.append(x)
+                labels.append(label)
                 x = plant.step(plant.clip_action(u))
                 total += float(plant.reward(x))
-            return np.array(states), total
+            return np.array(states), np.array(labels), total
 
-        flown = [fly(expert, sigma) for sigma in noise]
+        flown = [fly(None, sigma) for sigma in noise]
         states = np.concatenate([f[0] for f in flown])
-        expert_rewards = [f[1] for f in flown]
+        labels = np.concatenate([f[1] for f in flown])
+        expert_rewards = [f[2] for f in flown]
         flights, theta, history = len(noise), None, []
         for _ in range(rounds):
             t0 = time.perf_counter()
             if history:   # DAgger: the clone's own states, labelled by the expert
                 visited = [fly(self._controller(theta), 0.0) for _ in range(clone_flights)]
                 flights += clone_flights
-                history[-1]["clone_rewards"] = [v[1] for v in visited]
+                history[-1]["clone_rewards"] = [v[2] for v in visited]
                 states = np.concatenate([states] + [v[0] for v in visited])
-            labels = np.array([plant.clip_action(expert(x)) for x in states])
+                labels = np.concatenate([labels] + [v[1] for v in visited])
             fit = fit_to_demonstrations(self.policy, augmented_inputs(self.spec, states),
                                         labels, theta0=theta, rng=rng, max_iter=max_iter,
                                         starts=starts)
             theta = fit.theta
             history.append({"states": int(states.shape[0]), "error": fit.error,
                             "status": fit.status, "seconds": time.perf_counter() - t0})
-        clone = [fly(self._controller(theta), 0.0)[1] for _ in range(clone_flights)]
+        clone = [fly(self._controller(theta), 0.0)[2] for _ in range(clone_flights)]
         flights += clone_flights
         history[-1]["clone_rewards"] = clone
         return Imitation(theta=theta, rounds=history, expert_rewards=expert_rewards,
