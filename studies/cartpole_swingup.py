@@ -280,7 +280,9 @@ def main(argv: list[str] | None = None) -> int:
 
     limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=10, help="run seeds 0 .. SEEDS-1")
+    ap.add_argument("--seeds", type=int, default=10,
+                    help="how many seeds: FIRST_SEED .. FIRST_SEED + SEEDS - 1")
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=4, help="controlled episodes")
     ap.add_argument("--initial-episodes", type=int, default=1, help="random-action episodes")
     ap.add_argument("--basis", type=int, default=50)
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         path = out / f"seed_{seed}.json"
         old = load_result(path, seed_config(cfg, seed), validate=check_seed_result(cfg))
         if old is not None:
