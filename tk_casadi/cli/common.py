@@ -82,9 +82,10 @@ def limit_blas_threads() -> int | None:
 
     The learner's linear algebra is many small factorisations (n <= ~1500) between
     single-threaded CasADi evaluations, so BLAS threads gain little and, with other jobs
-    on the cores, cost a lot: measured on the 2-core development machine at load ~3, a
-    4-output GP fit at n = 300 took 13 s with OpenBLAS's default threads and 0.46 s with
-    one. Uses ``threadpoolctl`` (works after NumPy is imported) and leaves the pools
+    on the cores, cost a lot: on the 2-core development machine with two other
+    single-threaded jobs running (load 2), a 4-output ``fit_gp`` at n = 300, D = 6 took
+    11-16 s wall with OpenBLAS's default threads and 0.58-0.67 s with one (three
+    repeats each). Uses ``threadpoolctl`` (works after NumPy is imported) and leaves the pools
     alone when any of ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` or
     ``MKL_NUM_THREADS`` is set. Returns the limit applied (None: none).
     """
