@@ -381,10 +381,9 @@ def _demonstration_start(policy: Policy, inputs: np.ndarray, actions: np.ndarray
         centres = inputs[rng.choice(n, size=N, replace=True)]
     lo, hi = policy._ll_bounds
     ell = np.clip(np.log(3.0 * sd), lo, hi)
-    sq = (((inputs[:, None, :] - centres[None, :, :]) / np.exp(ell)) ** 2).sum(axis=2)
-    Phi = np.exp(-0.5 * sq)                                            # (n, N)
-    sqc = (((centres[:, None, :] - centres[None, :, :]) / np.exp(ell)) ** 2).sum(axis=2)
-    K = np.exp(-0.5 * sqc) + np.exp(2 * _RBF_LOG_NOISE) * np.eye(N)
+    hyp = np.concatenate([ell, [_RBF_LOG_SIGNAL, _RBF_LOG_NOISE]])   # congp's kernel
+    Phi = se_ard(inputs, centres, hyp)                                   # (n, N)
+    K = se_ard(centres, centres, hyp) + np.exp(2 * _RBF_LOG_NOISE) * np.eye(N)
     ridge = 1e-6 * n
     beta = np.linalg.solve(Phi.T @ Phi + ridge * np.eye(N), Phi.T @ A)  # (N, F)
     return policy.flatten(RBFPolicyParams(
@@ -415,8 +414,8 @@ def fit_to_demonstrations(policy: Policy, inputs, actions, theta0=None,
     max_iter : IPOPT iteration limit
     starts : without ``theta0``, how many least-squares starts (k-means drawn anew each
         time) are optimised; the lowest error wins. The objective has many poor local
-        minima (a 10-RBF clone of the quadcopter autopilot ended between 0.014 and 0.098
-        from three starts), so a few starts pay.
+        minima (10-RBF clones of the quadcopter autopilot, 150 iterations, ended between
+        0.010 and 0.098 over six starts on the same data), so a few starts pay.
 
     Raises
     ------
