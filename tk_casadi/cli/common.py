@@ -73,10 +73,6 @@ def _convert(name: str, kind, text: str):
         raise OptionError(f"--param {name}: expected {article} {tname}, got {text!r}") from exc
 
 
-#: the environment variables that size the BLAS/OpenMP thread pools
-BLAS_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def limit_blas_threads() -> int | None:
     """One BLAS thread in this process, unless the user sized the pools.
 
@@ -89,12 +85,14 @@ def limit_blas_threads() -> int | None:
     alone when any of ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` or
     ``MKL_NUM_THREADS`` is set. Returns the limit applied (None: none).
     """
-    if any(os.environ.get(v) for v in BLAS_THREAD_VARS):
-        return None
     from threadpoolctl import threadpool_limits
 
+    from tk_casadi.study.worker import THREAD_VARS  # the one list of these variables
+
+    if any(os.environ.get(v) for v in THREAD_VARS):
+        return None
     threadpool_limits(limits=1, user_api="blas")
-    for var in BLAS_THREAD_VARS:   # worker processes started from here inherit it
+    for var in THREAD_VARS:   # worker processes started from here inherit it
         os.environ[var] = "1"
     return 1
 
