@@ -390,22 +390,23 @@ class Learner:
         half = (np.asarray(plant.action_high) - np.asarray(plant.action_low)) / 2
 
         def fly(controller, sigma):
-            """One flight: visited states, the expert's action at each (labelled in
-            flight, so an expert with internal state sees its own flight) and reward."""
-            x = plant.reset(rng)
-            if start is not None:
-                start(x)
-            states, labels, total = [], [], 0.0
-            for _ in range(self.steps):
+            """One :func:`run_episode`: visited states, the expert's action at each
+            (labelled in flight, so an expert with internal state sees its own flight)
+            and the episode's reward."""
+            labels: list[np.ndarray] = []
+
+            def act(x):
+                if start is not None and not labels:
+                    start(x)
                 label = plant.clip_action(expert(x))
+                labels.append(label)
                 u = label if controller is None else controller(x)
                 if sigma > 0:
                     u = u + sigma * half * rng.standard_normal(half.size)
-                states.append(x)
-                labels.append(label)
-                x = plant.step(plant.clip_action(u))
-                total += float(plant.reward(x))
-            return np.array(states), np.array(labels), total
+                return u
+
+            X, _, R = run_episode(plant, rng, self.steps, act)
+            return X[:-1], np.array(labels), float(R.sum())
 
         flown = [fly(None, sigma) for sigma in noise]
         states = np.concatenate([f[0] for f in flown])
