@@ -30,7 +30,10 @@ Columns: fit time, held-out error (root-mean-square error of the predictive mean
 the same against the full-1500 model's predictions), the time to build the policy-search
 NLP (return Function and IPOPT), (a) the expected return, (b) return + gradient (minimum
 of ``--repeat`` runs), (c) one policy optimisation (:meth:`PolicySearch.solve`,
-``--opt-iters`` IPOPT iterations, no wall-time limit) with its start and end return.
+``--opt-iters`` IPOPT iterations, no wall-time limit) with its start and end return, as
+wall time and as CPU time. (a) and (b) are CPU times (``time.process_time`` of this
+single-threaded process) unless ``--wall``: on the shared 2-core machine other jobs
+time-slice the benchmark and inflate wall times at random, but not CPU times.
 Before timing, every sparse model's return is checked against the NumPy rollout of
 ``tests/reference/numpy_rollout.py`` on the same FITC weights, and the first one's
 gradient against a central difference of that NumPy return.
@@ -73,7 +76,7 @@ NOISE_LEVELS = (0.05, 0.10, 0.20, 0.30)  # action noise, fraction of the half ra
 N_BASIS = 10
 HYP_POINTS = 300  # PILCO's threshold between the full and the sparse GP
 TABLE_HEADER = ("| model | n | M | fit s | err/std | err vs full | build s | (a) J s | (a)/ref "
-                "| (b) J+grad s | (b)/ref | (c) opt s | iters | J start -> end |")
+                "| (b) J+grad s | (b)/ref | (c) opt s | (c) CPU s | iters | J start -> end |")
 
 
 @dataclass
@@ -88,18 +91,25 @@ class Row:
     fwd_s: float = np.nan
     grad_s: float = np.nan
     opt_s: float = np.nan
+    opt_cpu_s: float = np.nan
     iters: int | None = None
     J0: float = np.nan
     J1: float = np.nan
     notes: list[str] = field(default_factory=list)
 
 
+#: The clock of (a) and (b): CPU time unless ``--wall`` (see the module docstring).
+CLOCK = [time.process_time]
+
+
 def best_time(fn, repeat: int) -> float:
+    """Smallest time of ``repeat`` calls (seconds) on :data:`CLOCK`."""
+    clock = CLOCK[0]
     best = np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = clock()
         fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return best
 
 
@@ -154,7 +164,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hyp-points", type=int, default=None,
                         help="subset of the full GP whose hyper-parameters all models use (300)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--wall", action="store_true",
+                        help="time (a) and (b) on the wall clock instead of CPU time")
     args = parser.parse_args(argv)
+    if args.wall:
+        CLOCK[0] = time.perf_counter
     quick = args.quick
     n = args.n or (150 if quick else 1500)
     n_test = 60 if quick else 500
@@ -179,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Sparse-GP benchmark: helicopter, E = {E} outputs, {D_in} GP inputs, "
           f"{len(spec.model_inputs)} policy inputs, H = {H}, {N_BASIS} RBFs; n = {n} training, "
           f"{n_test} held-out transitions; BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}, "
-          f"casadi {ca.__version__}; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
+          f"casadi {ca.__version__}; (a), (b) on {'wall' if args.wall else 'CPU'} time; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
           f"on {os.cpu_count()} cores", flush=True)
 
     policy = RBFPolicy.for_bounds(len(spec.model_inputs), plant.action_low, plant.action_high,
@@ -268,11 +282,12 @@ def main(argv: list[str] | None = None) -> int:
         if not is_full_n or args.full:
             row.grad_s = best_time(lambda g=grad_fn: g(theta0), 1 if is_full_n else repeat)
         if not is_full_n:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SearchWarning)  # a fixed iteration budget
                 res = search.solve(theta0, m0, s0)
             row.opt_s = time.perf_counter() - t
+            row.opt_cpu_s = time.process_time() - c
             row.iters, row.J0, row.J1 = res.iterations, res.initial_return, res.expected_return
         else:
             grad = row.grad_s if np.isfinite(row.grad_s) else (
@@ -285,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
                                 f"; gradient estimated from the {r_small.name} ratio") + ")")
         print(f"  {row.name:10s} build {row.build_s:6.1f} s, (a) {row.fwd_s:8.3f} s, "
               f"(b) {fmt(row.grad_s, '.3f'):>8s} s, (c) {fmt(row.opt_s, '.1f')} s "
-              f"{fmt(row.iters, 'd')} iterations", flush=True)
+              f"(CPU {fmt(row.opt_cpu_s, '.1f')} s) {fmt(row.iters, 'd')} iterations",
+              flush=True)
         rows.append(row)
 
     ref = r_small
@@ -296,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{fmt(r.err, '.4f')} | {fmt(r.err_full, '.4f')} | {fmt(r.build_s, '.1f')} | "
               f"{fmt(r.fwd_s, '.3f')} | {fmt(r.fwd_s / ref.fwd_s, '.2f')} | "
               f"{fmt(r.grad_s, '.3f')} | {fmt(r.grad_s / ref.grad_s, '.2f')} | "
-              f"{fmt(r.opt_s, '.1f')} | {fmt(r.iters, 'd')} | "
+              f"{fmt(r.opt_s, '.1f')} | {fmt(r.opt_cpu_s, '.1f')} | {fmt(r.iters, 'd')} | "
               f"{fmt(r.J0, '.4g')} -> {fmt(r.J1, '.4g')} |")
     print("\nNotes:")
     for r in rows:

@@ -86,6 +86,17 @@ typedef long long int casadi_int;
 static const double ZEROS[ZSIZE];
 #define IN(p) ((p) ? (p) : ZEROS)
 
+/* 8 doubles as one GCC vector (one AVX-512 register; two or four registers on narrower
+   CPUs, which gcc lowers to); the unaligned, aliasing variant is for loads and stores. */
+typedef double v8 __attribute__((vector_size(64)));
+typedef double v8u __attribute__((vector_size(64), aligned(8), __may_alias__));
+static inline v8 vload(const double* p) { return *(const v8u*)p; }
+static inline void vstore(double* p, v8 v) { *(v8u*)p = v; }
+static inline v8 vzero(void) { v8 z = {0, 0, 0, 0, 0, 0, 0, 0}; return z; }
+static inline double vsum(v8 v) {
+  return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]));
+}
+
 static const casadi_int sp_m[3] = {D, 1, 1}, sp_P[3] = {D, D * E, 1},
                         sp_Q[3] = {D, D * NP, 1}, sp_c[3] = {NP, 1, 1},
                         sp_M[3] = {E, 1, 1},
@@ -160,28 +171,50 @@ static void centre(const double* X, const double* m, double* q) {
   }
 }
 
-/* out_i = q_i^T M q_i (+ add) */
+/* out_i = q_i^T M q_i (+ add), 8 rows at a time, over the upper triangle of M + M^T */
 static void quad_rows(const double* q, const double* M, double add, double* out) {
-  for (casadi_int i = 0; i < LD; ++i) out[i] = add;
-  for (int l = 0; l < D; ++l)
+  double Ms[D * D];
+  for (int k = 0; k < D; ++k) {
+    Ms[k + k * D] = M[k + k * D];
+    for (int l = k + 1; l < D; ++l) Ms[l + k * D] = M[k + l * D] + M[l + k * D];
+  }
+  for (casadi_int i0 = 0; i0 < LD; i0 += 8) {
+    v8 acc = vzero() + add;
     for (int k = 0; k < D; ++k) {
-      const double c = M[k + l * D];
-      const double *qk = q + k * LD, *ql = q + l * LD;
-#pragma omp simd
-      for (casadi_int i = 0; i < LD; ++i) out[i] += c * qk[i] * ql[i];
+      const v8 qk = vload(q + k * LD + i0);
+      const double* Mk = Ms + k * D;
+      v8 t = Mk[k] * qk;
+      for (int l = k + 1; l < D; ++l) t += Mk[l] * vload(q + l * LD + i0);
+      acc += t * qk;
     }
+    vstore(out + i0, acc);
+  }
 }
 
-/* A = q M (N x D) */
+/* A = q M (N x D), 8 rows and 4 columns at a time */
 static void times_small(const double* q, const double* M, double* A) {
-  for (int l = 0; l < D; ++l) {
-    double* Al = A + l * LD;
-    for (casadi_int i = 0; i < LD; ++i) Al[i] = 0.0;
-    for (int k = 0; k < D; ++k) {
-      const double c = M[k + l * D];
-      const double* qk = q + k * LD;
-#pragma omp simd
-      for (casadi_int i = 0; i < LD; ++i) Al[i] += c * qk[i];
+  for (casadi_int i0 = 0; i0 < LD; i0 += 8) {
+    int l = 0;
+    for (; l + 4 <= D; l += 4) {
+      const double *M0 = M + l * D, *M1 = M0 + D, *M2 = M1 + D, *M3 = M2 + D;
+      v8 a0 = vzero(), a1 = vzero(), a2 = vzero(), a3 = vzero();
+      for (int k = 0; k < D; ++k) {
+        const v8 qk = vload(q + k * LD + i0);
+        a0 += M0[k] * qk;
+        a1 += M1[k] * qk;
+        a2 += M2[k] * qk;
+        a3 += M3[k] * qk;
+      }
+      vstore(A + l * LD + i0, a0);
+      vstore(A + (l + 1) * LD + i0, a1);
+      vstore(A + (l + 2) * LD + i0, a2);
+      vstore(A + (l + 3) * LD + i0, a3);
+    }
+    for (; l < D; ++l) {
+      const double* Ml = M + l * D;
+      v8 a = vzero();
+      for (int k = 0; k < D; ++k) a += Ml[k] * vload(q + k * LD + i0);
+      vstore(A + l * LD + i0, a);
     }
   }
 }
@@ -215,11 +248,15 @@ static void weighted_sum(const double* q, const double* v, double* out) {
    (K null: no K term), iend(j) = N, or j when upper (the strict upper triangle; then
    dg_j = W_jj exp(t_jj) is returned too). With grad, also gu_i = sum_j g_ij,
    gw_j = sum_i g_ij and Gq_i = sum_j g_ij q_j over the same index set, g_ij the summands.
-   Columns are taken JB at a time: (1) the exponents of the block into T (A_i read once for
-   JB columns), (2) exp over T in a loop without other live registers (the vector exp is a
-   call that clobbers them), (3) weights and accumulations, with gu_i, Gq_i kept in
-   registers across the JB columns. Work arrays have LD = N rounded up to 8 rows, the padding
-   rows of q, A and al being 0, so that (1) and (2) need no remainder loops. */
+   Columns are taken JB at a time and rows 8 at a time, as GCC vectors (v8): (1) the
+   exponents of the block into T (each 8-row slice of A loaded once for the JB columns),
+   (2) exp over T in a loop without other live registers (the vector exp is a call that
+   clobbers them), (3) weights and accumulations, the JB columns' weights kept in registers
+   while each column of Gq is updated. Work arrays have LD = N rounded up to 8 rows, the
+   padding rows of q, A and al being 0, so that (1) and (2) need no remainder loops; (3)
+   takes its last rows (fewer than 8) one at a time. The loops are written on vectors rather
+   than left to gcc's vectoriser: with D > 16 gcc 12 did not unroll the k loops and
+   vectorised each length-D dot product instead (horizontal sums, 2x slower). */
 static double pair_sum(const double* q, const double* A, const double* al, const double* be,
                        const double* wa, const double* wb, const double* K, int upper,
                        int grad, double* T, double* gu, double* gw, double* Gq, double* dg) {
@@ -243,18 +280,16 @@ static double pair_sum(const double* q, const double* A, const double* al, const
       kmask[jj] = jj < nb ? 1.0 : 0.0;
       Kb[jj] = K ? K + j * N : 0;
     }
-    /* (1) exponents */
-#pragma omp simd
-    for (casadi_int i = 0; i < ilen; ++i) {
-      double ai[D];
-      _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) ai[k] = A[k * LD + i];
-      const double a0 = al[i];
-      _Pragma("GCC unroll 16")
-      for (int jj = 0; jj < JB; ++jj) {
-        double t = a0 + bb[jj];
-        _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) t += ai[k] * qb[jj][k];
-        T[jj * LD + i] = t;
+    /* (1) exponents, 8 rows at a time: one load of A per k for the JB columns */
+    for (casadi_int i0 = 0; i0 < ilen; i0 += 8) {
+      const v8 a0 = vload(al + i0);
+      v8 t[JB];
+      _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) t[jj] = a0 + bb[jj];
+      for (int k = 0; k < D; ++k) {
+        const v8 ak = vload(A + k * LD + i0);
+        _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) t[jj] += ak * qb[jj][k];
       }
+      _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) vstore(T + jj * LD + i0, t[jj]);
     }
     /* (2) exp */
     for (int jj = 0; jj < nb; ++jj) {
@@ -285,40 +320,40 @@ static double pair_sum(const double* q, const double* A, const double* al, const
       continue;
     }
     double gwb[JB];
-    for (int jj = 0; jj < JB; ++jj) gwb[jj] = 0.0;
     const casadi_int irect = upper ? j0 : N;  /* rows common to all columns of the block */
-    if (K) {
-#pragma omp simd reduction(+:gwb[:JB])
-      for (casadi_int i = 0; i < irect; ++i) {
-        double gui = gu[i], gq[D];
-        _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) gq[k] = Gq[k * LD + i];
-        const double wai = wa[i];
-        _Pragma("GCC unroll 16")
-      for (int jj = 0; jj < JB; ++jj) {
-          const double g = (wai * wbb[jj] - kmask[jj] * Kb[jj][i]) * T[jj * LD + i];
-          gui += g;
-          gwb[jj] += g;
-          _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) gq[k] += g * qb[jj][k];
+    const casadi_int ivec = irect / 8 * 8;    /* of which in whole 8-row vectors */
+    {
+      v8 gwv[JB];
+      _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) gwv[jj] = vzero();
+      for (casadi_int i0 = 0; i0 < ivec; i0 += 8) {
+        const v8 wai = vload(wa + i0);
+        v8 g[JB], gsum = vzero();
+        _Pragma("GCC unroll 8")
+        for (int jj = 0; jj < JB; ++jj) {
+          v8 w = wai * wbb[jj];
+          if (K) w -= kmask[jj] * vload(Kb[jj] + i0);
+          g[jj] = w * vload(T + jj * LD + i0);
+          gsum += g[jj];
+          gwv[jj] += g[jj];
         }
-        gu[i] = gui;
-        _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) Gq[k * LD + i] = gq[k];
-      }
-    } else {
-#pragma omp simd reduction(+:gwb[:JB])
-      for (casadi_int i = 0; i < irect; ++i) {
-        double gui = gu[i], gq[D];
-        _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) gq[k] = Gq[k * LD + i];
-        const double wai = wa[i];
-        _Pragma("GCC unroll 16")
-      for (int jj = 0; jj < JB; ++jj) {
-          const double g = wai * wbb[jj] * T[jj * LD + i];
-          gui += g;
-          gwb[jj] += g;
-          _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) gq[k] += g * qb[jj][k];
+        vstore(gu + i0, vload(gu + i0) + gsum);
+        for (int k = 0; k < D; ++k) {
+          v8 acc = vload(Gq + k * LD + i0);
+          _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) acc += g[jj] * qb[jj][k];
+          vstore(Gq + k * LD + i0, acc);
         }
-        gu[i] = gui;
-        _Pragma("GCC unroll 16") for (int k = 0; k < D; ++k) Gq[k * LD + i] = gq[k];
       }
+      _Pragma("GCC unroll 8") for (int jj = 0; jj < JB; ++jj) gwb[jj] = vsum(gwv[jj]);
+    }
+    for (casadi_int i = ivec; i < irect; ++i) {  /* the remaining rows, one at a time */
+      double gui = 0.0;
+      for (int jj = 0; jj < JB; ++jj) {
+        const double g = (wa[i] * wbb[jj] - (K ? kmask[jj] * Kb[jj][i] : 0.0)) * T[jj * LD + i];
+        gui += g;
+        gwb[jj] += g;
+        for (int k = 0; k < D; ++k) Gq[k * LD + i] += g * qb[jj][k];
+      }
+      gu[i] += gui;
     }
     if (upper) {  /* the triangle inside the diagonal block, and the diagonal */
       for (int jj = 0; jj < nb; ++jj) {

@@ -27,7 +27,8 @@ from tk_casadi.fused_moments import compiled_gp_moments, fused_gp_moments, pair_
 from tk_casadi.gp import posterior
 from tk_casadi.moments import gp_moments_graph
 
-SIZES = [(5, 1, 1), (8, 2, 2), (37, 3, 3), (41, 6, 4)]
+# the last two: wider than 16 inputs (the helicopter has 19), rows not a multiple of 8
+SIZES = [(5, 1, 1), (8, 2, 2), (37, 3, 3), (41, 6, 4), (29, 19, 2), (67, 17, 3)]
 
 
 def _routine_available() -> bool:
