@@ -35,8 +35,10 @@ wall time and as CPU time. (a) and (b) are CPU times (``time.process_time`` of t
 single-threaded process) unless ``--wall``: on the shared 2-core machine other jobs
 time-slice the benchmark and inflate wall times at random, but not CPU times.
 Before timing, every sparse model's return is checked against the NumPy rollout of
-``tests/reference/numpy_rollout.py`` on the same FITC weights, and the first one's
-gradient against a central difference of that NumPy return.
+``tests/reference/numpy_rollout.py`` on the same FITC weights, to 1e-8 or ten times the
+change that reordering or rounding the model makes in the NumPy return itself
+(:func:`rounding_floor`), whichever is larger,
+and the first one's gradient against a central difference of that NumPy return.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ from tk_casadi.search import PolicySearch, SearchOptions  # noqa: E402
 NOISE_LEVELS = (0.05, 0.10, 0.20, 0.30)  # action noise, fraction of the half range
 N_BASIS = 10
 HYP_POINTS = 300  # PILCO's threshold between the full and the sparse GP
+ROUNDING_PERMUTATIONS = 2  # reorderings of the inducing inputs (rounding_floor)
 TABLE_HEADER = ("| model | n | M | fit s | err/std | err vs full | build s | (a) J s | (a)/ref "
                 "| (b) J+grad s | (b)/ref | (c) opt s | (c) CPU s | iters | J start -> end |")
 
@@ -111,6 +114,32 @@ def best_time(fn, repeat: int) -> float:
         fn()
         best = min(best, clock() - t)
     return best
+
+
+def rounding_floor(data: DynamicsData, policy, spec: RolloutSpec, theta, m0, s0,
+                   J: float) -> float:
+    """Largest relative change of the NumPy return when the inducing inputs are summed in
+    another order, or when the model's numbers and ``theta`` move by a rounding error
+    (relative 2e-16): the rounding noise of the problem itself. The FITC sums cancel large
+    terms (``iK`` holds ``K_mm^-1 - Q^-1``): with M = 100 either change moves the 50-step
+    return by 1e-8 to 3e-8 relative, so a fixed tolerance would flag summation order.
+    """
+    floor = 0.0
+    for seed in range(ROUNDING_PERMUTATIONS):
+        p = np.random.default_rng(100 + seed).permutation(data.inputs.shape[0])
+        dp = DynamicsData(inputs=data.inputs[p], beta=data.beta[p], iK=data.iK[:, p][:, :, p],
+                          log_hyp=data.log_hyp)
+        r = np.random.default_rng(200 + seed)
+
+        def ulp(a, r=r):
+            return a * (1 + 2e-16 * r.standard_normal(np.shape(a)))
+
+        dq = DynamicsData(inputs=ulp(data.inputs), beta=ulp(data.beta), iK=ulp(data.iK),
+                          log_hyp=data.log_hyp)
+        for dd, th in ((dp, theta), (dq, ulp(theta))):
+            Jp, _ = np_expected_return(dd, policy, spec, th, m0, s0)
+            floor = max(floor, abs(Jp - J) / max(abs(J), 1e-300))
+    return floor
 
 
 def flight_data(plant, spec: RolloutSpec, episodes: int, rng: np.random.Generator):
@@ -193,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Sparse-GP benchmark: helicopter, E = {E} outputs, {D_in} GP inputs, "
           f"{len(spec.model_inputs)} policy inputs, H = {H}, {N_BASIS} RBFs; n = {n} training, "
           f"{n_test} held-out transitions; BLAS threads {os.environ.get('OPENBLAS_NUM_THREADS')}, "
-          f"casadi {ca.__version__}; (a), (b) on {'wall' if args.wall else 'CPU'} time; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
+          f"casadi {ca.__version__}; (a), (b) on {'wall' if args.wall else 'CPU'} time; "
+          f"load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
           f"on {os.cpu_count()} cores", flush=True)
 
     policy = RBFPolicy.for_bounds(len(spec.model_inputs), plant.action_low, plant.action_high,
@@ -254,8 +284,11 @@ def main(argv: list[str] | None = None) -> int:
         if row.M is not None:  # check against NumPy before timing
             J_np, _ = np_expected_return(data, policy, spec, theta0, m0, s0)
             diff = abs(J - J_np) / max(abs(J_np), 1e-300)
-            row.notes.append(f"return {J:.10g} vs NumPy {J_np:.10g} (rel diff {diff:.1e})")
-            if diff > 1e-7:
+            floor = rounding_floor(data, policy, spec, theta0, m0, s0, J_np)
+            tol = max(1e-8, 10 * floor)
+            row.notes.append(f"return {J:.10g} vs NumPy {J_np:.10g} (rel diff {diff:.1e}; "
+                             f"NumPy's own rounding floor {floor:.1e}, tolerance {tol:.1e})")
+            if diff > tol:
                 ok = False
                 row.notes.append("FAILED: return disagrees with NumPy")
             if not checked_gradient:
