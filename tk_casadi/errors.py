@@ -34,6 +34,7 @@ Warnings::
     ├── JitterWarning             jitter was added to make a kernel matrix PD
     ├── FitWarning                a GP hyper-parameter fit did not report success
     ├── SearchWarning             a policy search did not report success
+    ├── EpisodeWarning            an episode ended early: the plant failed mid-episode
     └── CompiledCodeWarning       compiled code is unavailable (pure MX used instead)
 """
 
@@ -50,6 +51,7 @@ __all__ = [
     "ArtifactMissingError",
     "CompiledCodeWarning",
     "DataError",
+    "EpisodeWarning",
     "ExportChecksumError",
     "ExportError",
     "ExportFormatError",
@@ -187,6 +189,11 @@ class FitWarning(TkCasadiWarning):
 
 class SearchWarning(TkCasadiWarning):
     """IPOPT ended a policy search without reporting success; the best iterate was kept."""
+
+
+class EpisodeWarning(TkCasadiWarning):
+    """An episode ended before its last step because the plant failed (see
+    :func:`tk_casadi.learner.run_episode`)."""
 
 
 class CompiledCodeWarning(TkCasadiWarning):

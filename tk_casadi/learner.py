@@ -20,7 +20,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tk_casadi.errors import DataError, SearchWarning
+from tk_casadi.errors import (
+    DataError,
+    EpisodeWarning,
+    NonFiniteStateError,
+    PhysicsError,
+    SearchWarning,
+)
 from tk_casadi.gp import (
     GPFitOptions,
     GPModel,
@@ -290,19 +296,37 @@ def run_episode(plant: Plant, rng: np.random.Generator, steps: int,
                 controller: Callable[[np.ndarray], np.ndarray]):
     """Run one episode from a fresh initial state.
 
+    An episode in which the plant fails (its state becomes NaN or infinite,
+    :class:`~tk_casadi.errors.NonFiniteStateError`, or its simulator stops,
+    :class:`~tk_casadi.errors.PhysicsError`: e.g. an aircraft tumbling out of its flight
+    envelope) ends at the failing step, with an :class:`~tk_casadi.errors.EpisodeWarning`:
+    the states and actions before it are returned (the failed step is not data), and the
+    rewards of the failed and the remaining steps are 0, so that the reward array keeps
+    ``steps`` entries and a crash scores as a crash.
+
     Returns
     -------
-    states (steps+1, D), actions (steps, F), rewards (steps,)
+    states (T+1, D), actions (T, F), rewards (steps,), with T = steps unless the plant
+    failed at step T + 1
     """
     x = plant.reset(rng)
     X, U, R = [x], [], []
-    for _ in range(steps):
+    for t in range(steps):
         u = plant.clip_action(controller(x))
-        x = plant.step(u)
+        try:
+            x = plant.step(u)
+        except (NonFiniteStateError, PhysicsError) as exc:
+            warnings.warn(f"{plant.name}: episode ended at step {t + 1} of {steps}: {exc}. "
+                          f"The {steps - t} rewards from there on count as 0; the "
+                          f"{t} steps before it are kept as data", EpisodeWarning,
+                          stacklevel=2)
+            R.extend([0.0] * (steps - t))
+            break
         X.append(x)
         U.append(u)
         R.append(plant.reward(x))
-    return np.array(X), np.array(U), np.array(R)
+    U = np.array(U, dtype=float).reshape(len(X) - 1, len(plant.action_low))
+    return np.array(X), U, np.array(R, dtype=float)
 
 
 def initial_input_distribution(spec: RolloutSpec, m0: np.ndarray, s0: np.ndarray):
@@ -406,7 +430,8 @@ class Learner:
                 return u
 
             X, _, R = run_episode(plant, rng, self.steps, act)
-            return X[:-1], np.array(labels), float(R.sum())
+            # a flight that failed mid-episode labelled one state more than it kept
+            return X[:-1], np.array(labels[:len(X) - 1]), float(R.sum())
 
         flown = [fly(None, sigma) for sigma in noise]
         states = np.concatenate([f[0] for f in flown])

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from tk_casadi.errors import PhysicsError
 from tk_casadi.plant import SaturatingReward
 from tk_casadi.validation import Fields
 
@@ -310,6 +311,21 @@ class AircraftMixin:
 
     #: Runge-Kutta step used inside one control period [s] (stiff ground contact).
     rk4_step_size: float = 0.01
+    #: Smallest ``cos(pitch)`` a step may end at (pitch within 84 degrees of level). The ZYX
+    #: Euler-angle kinematics divide by ``cos(pitch)``; an aircraft pitched past this has
+    #: flipped, and integrating on through the singularity drives the roll and yaw rates
+    #: to 1e13 within a step (a learned helicopter policy, tumbling on the ground).
+    min_cos_pitch: float = 0.1
+
+    def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x_next = super()._advance(x, u)
+        pitch = x_next[STATE_NAMES.index("theta")]
+        if np.isfinite(pitch) and np.cos(pitch) < self.min_cos_pitch:
+            raise PhysicsError(
+                f"{self.name}: the aircraft flipped (pitch {np.degrees(pitch):.0f} degrees "
+                f"after action {u}, from state {x}); the Euler-angle model is singular at "
+                f"90 degrees and stops at cos(pitch) < {self.min_cos_pitch}")
+        return x_next
 
     def _setup_task(self, params: GroundParams) -> None:
         self.state_names = STATE_NAMES

@@ -256,6 +256,34 @@ def test_contact_is_resolved_by_the_rk4_substeps():
     np.testing.assert_allclose(a, b, atol=1e-3)
 
 
+@pytest.mark.parametrize("name,pitch,rate", [("quadcopter", 0.6, 1.0), ("helicopter", 1.0, 2.0)])
+def test_a_flip_stops_the_plant_before_the_euler_angle_singularity(name, pitch, rate):
+    """Pitched past 84 degrees the craft has flipped; integrating on through 90 degrees,
+    where the ZYX kinematics divide by cos(pitch), blew a helicopter's rates up to 1e13."""
+    from tk_casadi.errors import EpisodeWarning, PhysicsError
+    from tk_casadi.learner import run_episode
+
+    plant = models.load(name)
+    x0 = np.zeros(12)
+    x0[2], x0[4], x0[10] = 5.0, pitch, rate  # 5 m up, pitched up and pitching on
+    u = np.array([0.5, 0.0, 1.0, 0.0])  # full pitch command
+    plant.reset(np.random.default_rng(0), x0=x0)
+    seen = []
+    with pytest.raises(PhysicsError, match="flipped"):
+        for _ in range(12):
+            seen.append(plant.step(u)[4])
+    assert seen and all(np.cos(p) >= plant.min_cos_pitch for p in seen)
+    with pytest.raises(PhysicsError, match="refusing to step"):
+        plant.step(u)
+    # level flight is untouched, and an episode that flips ends there
+    plant.reset(np.random.default_rng(0))
+    assert np.all(np.isfinite(plant.step([0.5, 0.0, 0.0, 0.0])))
+    plant.initial_mean, plant.initial_cov = x0, np.eye(12) * 1e-16
+    with pytest.warns(EpisodeWarning, match="flipped"):
+        X, U, R = run_episode(plant, np.random.default_rng(1), 20, lambda x: u)
+    assert len(X) == len(seen) + 1 and len(R) == 20 and np.all(R[len(seen):] == 0)
+
+
 # ------------------------------------------------------------------ bad input
 @pytest.mark.parametrize("name", AIRCRAFT)
 def test_nan_action_raises_plant_input_error(name):

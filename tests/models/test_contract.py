@@ -15,6 +15,7 @@ import pytest
 
 import models
 from models.base import PlantInputError, SymbolicPlant, augment_angles, rk4_step
+from tk_casadi.errors import PhysicsError
 
 NAMES = models.registered()
 SYMBOLIC = tuple(n for n in NAMES if isinstance(models.load(n), SymbolicPlant))
@@ -29,11 +30,15 @@ def _random_actions(plant: models.Plant, rng: np.random.Generator, n: int) -> np
 
 
 def _rollout(plant: models.Plant, seed: int, n: int) -> np.ndarray:
-    """(n + 1, D) states of a rollout with random actions, all randomness from ``seed``."""
+    """(n + 1, D) states of a rollout with random actions, all randomness from ``seed``;
+    fewer when the plant fails on the way (random actions flip a quadcopter)."""
     rng = np.random.default_rng(seed)
     X = [plant.reset(rng)]
     for u in _random_actions(plant, rng, n):
-        X.append(plant.step(u))
+        try:
+            X.append(plant.step(u))
+        except PhysicsError:
+            break
     return np.array(X)
 
 

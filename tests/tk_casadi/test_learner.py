@@ -9,6 +9,7 @@ import pytest
 
 import models
 from tests.reference.numpy_rollout import np_expected_return
+from tk_casadi.errors import EpisodeWarning, NonFiniteStateError, PhysicsError
 from tk_casadi.gp import GPFitOptions
 from tk_casadi.learner import (
     Learner,
@@ -194,6 +195,57 @@ def test_run_episode_and_transitions(plant):
     assert Z.shape == (5, 6) and Y.shape == (5, 4)
     assert np.allclose(Z[:, 3], np.sin(X[:-1, 2])) and np.allclose(Z[:, 4], np.cos(X[:-1, 2]))
     assert np.allclose(Z[:, -1], 0.3)
+
+
+class _FailsAt:
+    """The real plant, with a simulator failure injected at one step of every episode."""
+
+    def __init__(self, plant, step: int, error):
+        self._plant, self._fail, self._error, self._t = plant, step, error, 0
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
+
+    def reset(self, rng, x0=None):
+        self._t = 0
+        return self._plant.reset(rng, x0)
+
+    def step(self, u):
+        self._t += 1
+        if self._t == self._fail:
+            raise self._error(f"{self._plant.name}: injected failure")
+        return self._plant.step(u)
+
+
+@pytest.mark.parametrize("error", [NonFiniteStateError, PhysicsError])
+def test_a_failing_plant_ends_the_episode_and_keeps_what_came_before(plant, error):
+    steps = 8
+    failing = _FailsAt(plant, 4, error)
+    with pytest.warns(EpisodeWarning, match=r"ended at step 4 of 8.*5 rewards"):
+        X, U, R = run_episode(failing, np.random.default_rng(0), steps,
+                              lambda x: np.array([0.3]))
+    X0, U0, R0 = run_episode(plant, np.random.default_rng(0), steps, lambda x: np.array([0.3]))
+    assert X.shape == (4, 4) and U.shape == (3, 1) and R.shape == (steps,)
+    np.testing.assert_array_equal(X, X0[:4])
+    np.testing.assert_array_equal(R[:3], R0[:3])
+    assert np.all(R[3:] == 0.0)
+    spec = RolloutSpec.from_plant(plant, horizon=5)
+    Z, Y = transitions(spec, X, U)
+    assert Z.shape == (3, 6) and Y.shape == (3, 4)
+    with pytest.warns(EpisodeWarning, match="ended at step 1 of 8"):
+        X, U, R = run_episode(_FailsAt(plant, 1, error), np.random.default_rng(0), steps,
+                              lambda x: np.array([0.3]))
+    assert X.shape == (1, 4) and U.shape == (0, 1) and np.all(R == 0.0)
+
+
+def test_the_learner_goes_on_after_an_episode_that_failed(plant):
+    failing = _FailsAt(plant, 9, PhysicsError)  # every episode fails at step 9 of 12
+    with pytest.warns(EpisodeWarning):
+        log = Learner(failing, LearnerOptions(episodes=1, **SMALL)).run(
+            np.random.default_rng(3))
+    assert [len(r.actions) for r in log.records] == [8, 8]
+    assert all(len(r.rewards) == 12 and np.all(r.rewards[8:] == 0) for r in log.records)
+    assert np.isfinite(log.records[-1].predicted_return)
 
 
 def test_initial_input_distribution_matches_sampling(plant):
