@@ -140,8 +140,9 @@ def _cmd_transfer(args) -> int:
         path = save_output(lambda p: write_json(p, run.to_dict()), args.out, "result file")
         print(f"wrote {path}")
     if args.plot:
-        path = save_output(lambda p: plot_curves([run], p, title=f"{args.algorithm} on "
-                                                 f"{args.plant} {params}"),
+        where = ", ".join(f"{k} = {v}" for k, v in params.items())
+        title = f"{args.algorithm} on {args.plant}" + (f" ({where})" if where else "")
+        path = save_output(lambda p: plot_curves([run], p, title=title),
                            args.plot, "plot")
         print(f"wrote {path}")
     return 0
