@@ -325,7 +325,7 @@ def run_episode(plant: Plant, rng: np.random.Generator, steps: int,
         X.append(x)
         U.append(u)
         R.append(plant.reward(x))
-    U = np.array(U, dtype=float).reshape(len(X) - 1, len(plant.action_low))
+    U = np.array(U, dtype=float).reshape(len(X) - 1, plant.action_dim)
     return np.array(X), U, np.array(R, dtype=float)
 
 
