@@ -101,6 +101,7 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import models  # noqa: E402
+from benchmarks.timing import CLOCK, best_time, permuted  # noqa: E402
 from tests.reference.numpy_rollout import np_expected_return  # noqa: E402
 from tk_casadi import pairsum  # noqa: E402
 from tk_casadi.gp import fit_gp  # noqa: E402
@@ -134,21 +135,8 @@ SX_TIME_LIMIT = 120.0  # seconds for the SX child
 
 
 # ------------------------------------------------------------------------- helpers
-#: ``time.process_time`` (CPU time of this single-threaded process) unless ``--wall``: on the
-#: shared 2-core machine other jobs time-slice the benchmark, which inflates wall times by up
-#: to 2x at random, but not CPU times. ``(c)`` is always wall time (IPOPT's own clock).
-CLOCK = [time.process_time]
-
-
-def best_time(fn, repeat: int) -> float:
-    """Smallest time of ``repeat`` calls (seconds) on :data:`CLOCK`."""
-    clock = CLOCK[0]
-    best = np.inf
-    for _ in range(repeat):
-        t = clock()
-        fn()
-        best = min(best, clock() - t)
-    return best
+# CLOCK (benchmarks.timing): CPU time unless ``--wall``; ``(c)`` is always wall time
+# (IPOPT's own clock).
 
 
 def ridders(f, h: float, shrink: float = 2.0, levels: int = 8) -> tuple[float, float]:
@@ -289,9 +277,7 @@ def measure_numpy(pb: Problem) -> None:
     runs.append(clock() - t)
     floor = 0.0
     for seed in range(PERMUTATIONS):
-        p = np.random.default_rng(seed).permutation(pb.n)
-        dp = DynamicsData(inputs=d.inputs[p], beta=d.beta[p], iK=d.iK[:, p][:, :, p],
-                          log_hyp=d.log_hyp)
+        dp = permuted(d, np.random.default_rng(seed).permutation(pb.n))
         t = clock()
         Jp, _ = np_expected_return(dp, *args, pb.theta0, pb.m0, pb.s0)
         runs.append(clock() - t)

@@ -59,6 +59,7 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import models  # noqa: E402
+from benchmarks.timing import CLOCK, best_time, permuted  # noqa: E402
 from models.autopilot import Autopilot  # noqa: E402
 from tests.reference.numpy_rollout import np_expected_return  # noqa: E402
 from tk_casadi.errors import FitWarning, SearchWarning  # noqa: E402
@@ -101,19 +102,6 @@ class Row:
     notes: list[str] = field(default_factory=list)
 
 
-#: The clock of (a) and (b): CPU time unless ``--wall`` (see the module docstring).
-CLOCK = [time.process_time]
-
-
-def best_time(fn, repeat: int) -> float:
-    """Smallest time of ``repeat`` calls (seconds) on :data:`CLOCK`."""
-    clock = CLOCK[0]
-    best = np.inf
-    for _ in range(repeat):
-        t = clock()
-        fn()
-        best = min(best, clock() - t)
-    return best
 
 
 def rounding_floor(data: DynamicsData, policy, spec: RolloutSpec, theta, m0, s0,
@@ -126,9 +114,7 @@ def rounding_floor(data: DynamicsData, policy, spec: RolloutSpec, theta, m0, s0,
     """
     floor = 0.0
     for seed in range(ROUNDING_PERMUTATIONS):
-        p = np.random.default_rng(100 + seed).permutation(data.inputs.shape[0])
-        dp = DynamicsData(inputs=data.inputs[p], beta=data.beta[p], iK=data.iK[:, p][:, :, p],
-                          log_hyp=data.log_hyp)
+        dp = permuted(data, np.random.default_rng(100 + seed).permutation(data.inputs.shape[0]))
         r = np.random.default_rng(200 + seed)
 
         def ulp(a, r=r):
