@@ -127,6 +127,24 @@ def test_lml_callback_gives_casadi_the_exact_gradient():
     np.testing.assert_allclose(np.array(grad).ravel(), ref_lml_grad(X, y, h0), rtol=1e-8)
 
 
+def test_lml_callback_switches_target_and_resets_its_cache():
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(15, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), X[:, 1] ** 2]) + 0.05 * rng.standard_normal((15, 2))
+    cb = LMLCallback("lml_switch", X, Y[:, 0])
+    h = ca.MX.sym("h", 4)
+    f = ca.Function("f", [h], [cb(h), ca.gradient(cb(h), h)])
+    h0 = np.array([0.2, -0.1, 0.0, -1.5])
+    f(h0)
+    cb.set_target(Y[:, 1])
+    assert (cb.n_value, cb.n_grad) == (0, 0)
+    val, grad = f(h0)  # the same point: must not reuse the first column's factor
+    assert float(val) == pytest.approx(ref_lml(X, Y[:, 1], h0), rel=1e-10)
+    np.testing.assert_allclose(np.array(grad).ravel(), ref_lml_grad(X, Y[:, 1], h0), rtol=1e-8)
+    with pytest.raises(ValueError, match="15 entries"):
+        cb.set_target(Y[:5, 0])
+
+
 # ----------------------------------------------------------------------------- fitting
 def test_recovers_hyperparameters_of_gp_prior_samples():
     rng = np.random.default_rng(3)
@@ -183,6 +201,52 @@ def test_restarts_keep_the_best_and_are_seeded(fitted):
     r2 = fit_gp(X, Y, opts)
     np.testing.assert_array_equal(r1.log_hyp, r2.log_hyp)
     assert np.all(r1.fit_report.objective <= model.fit_report.objective + 1e-8)
+
+
+@pytest.mark.parametrize("max_points", [None, 30])
+def test_fit_posterior_equals_a_fresh_factorisation(max_points, monkeypatch):
+    # fit_gp reuses the LML's last factorisation for the posterior (all points only)
+    import tk_casadi.gp.model as gp_model
+    seen = []
+
+    def recording(*args, factors=None, **kw):
+        seen.append(factors)
+        return real(*args, factors=factors, **kw)
+
+    real = gp_model.posterior
+    monkeypatch.setattr(gp_model, "posterior", recording)
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(60, 3))
+    Y = np.column_stack([np.sin(X[:, 0]) + X[:, 2], np.cos(X[:, 1])])
+    Y = Y + 0.05 * rng.standard_normal(Y.shape)
+    model = fit_gp(X, Y, GPFitOptions(max_points=max_points))
+    if max_points is None:  # both outputs' factors were reused
+        assert len(seen[0]) == 2 and all(f is not None for f in seen[0])
+    else:
+        assert seen[0] is None
+    fresh = GPModel.from_data(X, Y, model.log_hyp).posterior
+    post = model.posterior
+    for name in ("beta", "iK", "chol"):
+        a, b = getattr(post, name), getattr(fresh, name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max(), err_msg=name)
+    np.testing.assert_array_equal(post.iK, np.transpose(post.iK, (0, 2, 1)))
+    np.testing.assert_array_equal(post.jitter, 0.0)
+    n = X.shape[0]
+    for a in range(Y.shape[1]):  # the reused pieces fit together: L L^T K^-1 = I
+        L = post.chol[a]
+        np.testing.assert_allclose(L @ L.T @ post.iK[a], np.eye(n), atol=1e-8)
+
+
+def test_posterior_rejects_factors_of_the_wrong_size(fitted):
+    from tk_casadi.gp.posterior import posterior
+    X, Y, model = fitted
+    H = model.log_hyp
+    L = model.posterior.chol[0]
+    with pytest.raises(DataError, match="one entry per output"):
+        posterior(X, Y, H, factors=[None])
+    bad = [(L[:-1, :-1], model.posterior.beta[:-1, 0], None)] + [None] * (Y.shape[1] - 1)
+    with pytest.raises(DataError, match="do not match"):
+        posterior(X, Y, H, factors=bad)
 
 
 def test_subsample_fits_on_max_points_but_predicts_with_all():

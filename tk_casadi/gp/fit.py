@@ -262,19 +262,30 @@ def fit_gp(
         # measured at n = 300, D = 6, E = 4: 120 LML values + 82 gradients instead of
         # 221 + 110 with IPOPT's default history of 6
         "ipopt.limited_memory_max_history": 20,
+        # the L-BFGS update as extra rows of one KKT factorisation instead of IPOPT's
+        # default Sherman-Morrison solves (2 x history back-solves per iteration): the same
+        # steps up to rounding, 0.9 -> 0.65 ms of IPOPT's own time per iteration at n = 300
+        "ipopt.limited_memory_aug_solver": "extended",
+        # no second-order correction steps: on the LML they cost an evaluation each and were
+        # rejected (measured on 4 fits, n = 80-300: 439 -> 397 LML values, the same
+        # iterations and optima)
+        "ipopt.max_soc": 0,
     }
 
     H = np.empty((D + 2, E))
     status, success, iters, kept, n_val, n_grad = [], [], [], [], [], []
+    # the LML's last factorisation per output, for the posterior (when the fit used every point)
+    factors: list | None = [] if Xf is X else None
     obj0, obj = np.empty(E), np.empty(E)
+    # one NLP for all outputs: only the callback's target column and the bounds change
+    lml_cb = LMLCallback("lml", Xf, Yf[:, 0])
+    h = ca.MX.sym("h", D + 2)
+    f_expr = -lml_cb(h) + hyp_penalty(h, log_std_x, opts)
+    g_expr = h[D] - h[D + 1]
+    solver = ca.nlpsol("gp_fit", "ipopt", {"x": h, "f": f_expr, "g": g_expr}, ipopt_opts)
+    objective = ca.Function("gp_obj", [h], [f_expr])
     for a in range(E):
-        lml_cb = LMLCallback(f"lml_{a}", Xf, Yf[:, a])
-        h = ca.MX.sym("h", D + 2)
-        penalty = hyp_penalty(h, log_std_x, opts)
-        f_expr = -lml_cb(h) + penalty
-        g_expr = h[D] - h[D + 1]
-        solver = ca.nlpsol(f"gp_fit_{a}", "ipopt", {"x": h, "f": f_expr, "g": g_expr}, ipopt_opts)
-        objective = ca.Function(f"gp_obj_{a}", [h], [f_expr])
+        lml_cb.set_target(Yf[:, a])
         lbx, ubx = hyp_bounds(log_std_x, float(log_std_y[a]), opts)
 
         h_init = project_hyp(H0[:, a], lbx, ubx, log_snr_max)
@@ -299,6 +310,8 @@ def fit_gp(
         f_best, h_best = (f_init, h_init) if kept_a else best[:2]
         st_a, ok_a, it_a = best[2:]
         H[:, a] = h_best
+        if factors is not None:
+            factors.append(lml_cb.factors_at(h_best))
         obj0[a], obj[a] = f_init, f_best
         status.append(st_a)
         success.append(ok_a)
@@ -323,4 +336,4 @@ def fit_gp(
         lml_evaluations=tuple(n_val), gradient_evaluations=tuple(n_grad),
         n_fit_points=Xf.shape[0], seconds=time.perf_counter() - t_start,
     )
-    return GPModel(X, Y, H, fit_report=report)
+    return GPModel(X, Y, H, fit_report=report, factors=factors)

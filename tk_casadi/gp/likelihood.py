@@ -45,15 +45,23 @@ def _lml_value(X: np.ndarray, y: np.ndarray, h: np.ndarray):
     return lml, (L, a, Kf, Z, sn2)
 
 
-def _lml_gradient(parts) -> np.ndarray:
-    """``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)`` from the pieces of :func:`_lml_value`."""
-    L, a, Kf, Z, sn2 = parts
-    D = Z.shape[1]
-    iK, info = scipy.linalg.lapack.dpotri(L, lower=1)  # lower triangle of K^-1
+def inverse_lower(L: np.ndarray) -> np.ndarray:
+    """The lower triangle of ``K^-1`` from the lower Cholesky factor ``L`` of ``K``
+    (LAPACK ``dpotri``; the strict upper triangle is that of ``L``, 0 for a cleaned one)."""
+    iK, info = scipy.linalg.lapack.dpotri(L, lower=1)
     if info != 0:
         raise NotPositiveDefiniteError(
             "inverting the kernel matrix from its Cholesky factor failed"
         )
+    return iK
+
+
+def _lml_gradient(parts) -> tuple[np.ndarray, np.ndarray]:
+    """``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)`` from the pieces of :func:`_lml_value`,
+    and the lower triangle of ``K^-1`` it needed."""
+    L, a, Kf, Z, sn2 = parts
+    D = Z.shape[1]
+    iK = inverse_lower(L)
     # WK = (a a^T - K^-1) * K_f (symmetric) is never formed: its row sums r and WK Z come
     # from the rank-one part and from M, the lower triangle of K^-1 * K_f (dpotri leaves the
     # upper triangle of the cleaned factor at 0), as M + M^T - diag(M): 20 % less time at
@@ -68,7 +76,7 @@ def _lml_gradient(parts) -> np.ndarray:
     grad[:D] = r @ Z**2 - (Z * WKZ).sum(0)
     grad[D] = float(r.sum())  # 1/2 tr(W 2 K_f)
     grad[D + 1] = sn2 * (float(a @ a) - float(np.trace(iK)))  # 1/2 tr(W 2 sigma^2 I)
-    return grad
+    return grad, iK
 
 
 def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
@@ -97,7 +105,7 @@ def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
     yv = np.asarray(y, dtype=float).reshape(-1)
     h = np.asarray(log_hyp_a, dtype=float).reshape(-1)
     lml, parts = _lml_value(X, yv, h)
-    return lml, _lml_gradient(parts)
+    return lml, _lml_gradient(parts)[0]
 
 
 class LMLCallback(ValueGradientCallback):
@@ -116,10 +124,22 @@ class LMLCallback(ValueGradientCallback):
         self._lml = 0.0
         self._parts = None
         self._grad: np.ndarray | None = None
+        self._iK_lower: np.ndarray | None = None
         self.n_value = 0
         self.n_grad = 0
         self.n_vars = self._nh
         self.construct(name, {})
+
+    def set_target(self, y: np.ndarray) -> None:
+        """Evaluate the LML of another target column from now on (same inputs), with
+        the cache and the evaluation counters reset: one NLP serves every output."""
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if y.shape != (self._X.shape[0],):
+            raise ValueError(f"target must have {self._X.shape[0]} entries, got {y.shape}")
+        self._y = y
+        self._key, self._parts, self._grad, self._iK_lower = None, None, None, None
+        self.n_value = 0
+        self.n_grad = 0
 
     def _at(self, h: np.ndarray) -> None:
         key = h.tobytes()
@@ -130,6 +150,7 @@ class LMLCallback(ValueGradientCallback):
             except NotPositiveDefiniteError:
                 self._lml, self._parts = -np.inf, None
             self._grad = None
+            self._iK_lower = None
             self._key = key
 
     def value(self, h: np.ndarray) -> float:
@@ -143,5 +164,14 @@ class LMLCallback(ValueGradientCallback):
             if self._parts is None:
                 self._grad = np.full(self._nh, np.nan)
             else:
-                self._grad = _lml_gradient(self._parts)
+                self._grad, self._iK_lower = _lml_gradient(self._parts)
         return self._grad
+
+    def factors_at(self, h: np.ndarray):
+        """``(L, K^-1 y, lower triangle of K^-1 or None)`` computed at exactly ``h`` (the
+        last point evaluated), or None: :func:`~tk_casadi.gp.posterior.posterior` reuses
+        them instead of factorising the kernel matrix again."""
+        h = np.asarray(h, dtype=float).reshape(-1)
+        if self._parts is None or h.tobytes() != self._key:
+            return None
+        return self._parts[0], self._parts[1], self._iK_lower

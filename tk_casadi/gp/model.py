@@ -9,7 +9,7 @@ objects that work on numbers and on SX/MX symbols alike. Models come from
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from functools import cached_property
 
 import casadi as ca
@@ -85,15 +85,19 @@ class GPModel:
     log_hyp: np.ndarray
     fit_report: FitReport | None = None
     posterior: Posterior = field(init=False, repr=False)
+    factors: InitVar[tuple | None] = field(default=None, kw_only=True)
+    """Per-output factorisations already computed for these exact data and
+    hyper-parameters (see :func:`~tk_casadi.gp.posterior.posterior`); :func:`fit_gp` passes
+    its own. Not stored."""
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, factors=None) -> None:
         X, Y, H = check_training_data(self.inputs, self.targets, self.log_hyp)
         if H is None:
             raise DataError("log_hyp is required")
         object.__setattr__(self, "inputs", _readonly(X))
         object.__setattr__(self, "targets", _readonly(Y))
         object.__setattr__(self, "log_hyp", _readonly(H))
-        post = posterior(X, Y, H)
+        post = posterior(X, Y, H, factors=factors)
         for name in ("beta", "iK", "chol", "jitter"):
             getattr(post, name).setflags(write=False)
         object.__setattr__(self, "posterior", post)

@@ -16,6 +16,7 @@ import scipy.linalg
 
 from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import se_ard
+from tk_casadi.gp.likelihood import inverse_lower
 from tk_casadi.validation import check_finite
 
 __all__ = ["Posterior", "check_training_data", "posterior"]
@@ -82,7 +83,8 @@ class Posterior:
     jitter: np.ndarray
 
 
-def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2) -> Posterior:
+def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2,
+              factors=None) -> Posterior:
     """Factorise ``K_a + sigma_a^2 I`` for every output, escalating jitter if needed.
 
     If a Cholesky factorisation fails (near-duplicate inputs with tiny noise), jitter
@@ -93,6 +95,13 @@ def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2) -> Po
     Parameters
     ----------
     inputs : (n, D), targets : (n, E), log_hyp : (D+2, E)
+    factors : sequence of E entries, optional
+        Per output, None or ``(L, beta, iK_lower)`` already computed for exactly these
+        data and hyper-parameters without jitter: the lower Cholesky factor (upper
+        triangle zero), ``K^-1 y`` and the lower triangle of ``K^-1`` (None: computed
+        here by ``dpotri``). :func:`~tk_casadi.gp.fit_gp` passes its last factorisation
+        of the LML, so that the kernel matrix is not formed and factorised twice. Only
+        the shapes are checked.
 
     Returns
     -------
@@ -101,12 +110,25 @@ def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2) -> Po
     X, Y, H = check_training_data(inputs, targets, log_hyp)
     n, D = X.shape
     E = Y.shape[1]
+    if factors is not None and len(factors) != E:
+        raise DataError(f"factors must have one entry per output ({E}), got {len(factors)}")
     beta = np.empty((n, E))
     iK = np.empty((E, n, n))
     chol = np.empty((E, n, n))
     jitter = np.zeros(E)
     eye = np.eye(n)
     for a in range(E):
+        if factors is not None and factors[a] is not None:
+            L, b, iK_lower = factors[a]
+            if np.shape(L) != (n, n) or np.shape(b) != (n,):
+                raise DataError(f"factors of output {a} do not match {n} training points")
+            if iK_lower is None:
+                iK_lower = inverse_lower(L)
+            chol[a] = L
+            iK[a] = np.tril(iK_lower)
+            iK[a] += np.tril(iK_lower, -1).T  # the upper triangle, mirrored
+            beta[:, a] = b
+            continue
         K = se_ard(X, X, H[:, a]) + np.exp(2.0 * H[D + 1, a]) * eye
         scale = float(np.mean(np.diag(K)))
         extra = 0.0
