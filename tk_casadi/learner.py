@@ -212,6 +212,12 @@ class EpisodeRecord:
     predicted_variances: np.ndarray | None = None
     search_trace: list[np.ndarray] = field(default_factory=list)
 
+    @property
+    def plant_failed(self) -> bool:
+        """Whether the plant failed during the episode (:func:`run_episode`): it then
+        has fewer actions than rewards, which keep one entry per planned step."""
+        return len(self.actions) < len(self.rewards)
+
 
 @dataclass(frozen=True)
 class Imitation:

@@ -66,6 +66,7 @@ def test_records_are_consistent(small_run, plant):
         assert r.actions.shape == (12, plant.action_dim)
         assert np.all(r.actions >= plant.action_low) and np.all(r.actions <= plant.action_high)
         assert r.reward == pytest.approx(sum(plant.reward(x) for x in r.states[1:]))
+        assert not r.plant_failed
     X, Y = small_run.inputs_targets()
     assert X.shape == (36, len(small_run.spec.model_inputs) + 1)
     assert np.allclose(Y, np.vstack([np.diff(r.states, axis=0) for r in recs]))
@@ -244,6 +245,7 @@ def test_the_learner_goes_on_after_an_episode_that_failed(plant):
         log = Learner(failing, LearnerOptions(episodes=1, **SMALL)).run(
             np.random.default_rng(3))
     assert [len(r.actions) for r in log.records] == [8, 8]
+    assert all(r.plant_failed for r in log.records)
     assert all(len(r.rewards) == 12 and np.all(r.rewards[8:] == 0) for r in log.records)
     assert np.isfinite(log.records[-1].predicted_return)
 
