@@ -87,7 +87,8 @@ def build_options(cfg: dict) -> LearnerOptions:
                              stall_tolerance=cfg["stall_tolerance"],
                              watchdog=cfg["watchdog"],
                              lbfgs_initialization=cfg["lbfgs_initialization"],
-                             ipopt_options=dict(cfg["ipopt"])))
+                             ipopt_options=dict(cfg["ipopt"])),
+        planning_std_scale=cfg.get("planning_std_scale", 1.0))
 
 
 def run_seed(seed: int, cfg: dict) -> dict:
@@ -272,7 +273,10 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "random_start_margin": args.random_start_margin,
             "min_improvement": args.min_improvement,
             "stall_iterations": args.stall_iterations, "stall_tolerance": args.stall_tolerance,
-            "watchdog": args.watchdog, "lbfgs_initialization": args.lbfgs_init, "ipopt": ipopt}
+            "watchdog": args.watchdog, "lbfgs_initialization": args.lbfgs_init, "ipopt": ipopt,
+            # only when used, so that seed files written before the option stay valid
+            **({} if args.planning_std_scale == 1.0
+               else {"planning_std_scale": args.planning_std_scale})}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -309,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="IPOPT limited_memory_initialization (scalar1, scalar2, ...)")
     ap.add_argument("--ipopt", action="append", default=[], metavar="KEY=VALUE",
                     help="extra IPOPT option (repeatable)")
+    ap.add_argument("--planning-std-scale", type=float, default=1.0,
+                    help="plan from the initial-state distribution with its std scaled by this")
     ap.add_argument("--out", default="results/cartpole_swingup")
     ap.add_argument("--plot-seed", type=int, default=None,
                     help="also plot that seed's predicted vs real trajectories")

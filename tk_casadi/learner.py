@@ -16,7 +16,7 @@ import dataclasses
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -113,6 +113,11 @@ class LearnerOptions:
     sparse_gp : SparseGPFitOptions
         Settings of the sparse fit; its ``gp`` field is replaced by ``gp`` above, so that
         penalties, bounds and the initial full-GP fit follow one setting.
+    planning_std_scale : float
+        The search plans from ``x0 ~ N(m0, planning_std_scale**2 S0)``, where the plant
+        starts from ``N(m0, S0)`` (> 0; 1: the plant's own distribution, as PILCO). Above
+        1 the policy is optimised over a wider set of initial states than it will meet;
+        the recorded predicted returns are then those of the wider distribution.
     """
 
     episodes: int = 5
@@ -128,6 +133,7 @@ class LearnerOptions:
     max_full_points: int | None = 300
     n_inducing: int = 300
     sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
+    planning_std_scale: float = 1.0
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -150,10 +156,29 @@ class LearnerOptions:
         f.integer("max_full_points", minimum=1, optional=True)
         f.integer("n_inducing", minimum=1)
         f.instance("sparse_gp", SparseGPFitOptions)
+        f.real("planning_std_scale", above=0.0)
         f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
                   f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
                   "(a sparse GP needs fewer inducing inputs than training points)",
                   field="n_inducing")
+
+    def identity(self) -> dict:
+        """The options as a dict for a result file's configuration hash.
+
+        ``dataclasses.asdict``, except that options added after result files existed
+        (:data:`LATER_OPTIONS`) are left out while at their default: a file written
+        before an option existed stays valid for runs that do not use it.
+        """
+        d = asdict(self)
+        for name, default in LATER_OPTIONS.items():
+            if d.get(name) == default:
+                del d[name]
+        return d
+
+
+#: ``LearnerOptions`` fields added after result files were first written, with the
+#: defaults under which :meth:`LearnerOptions.identity` leaves them out
+LATER_OPTIONS = {"planning_std_scale": 1.0}
 
 
 @dataclass(frozen=True)
@@ -526,7 +551,8 @@ class Learner:
 
         model = None
         log_hyp = None
-        m0, s0 = plant.initial_mean, plant.initial_cov
+        m0 = plant.initial_mean
+        s0 = np.asarray(plant.initial_cov, dtype=float) * o.planning_std_scale**2
         for k in range(o.episodes):
             spec = self.spec
             if o.horizon_schedule is not None:

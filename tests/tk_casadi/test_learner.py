@@ -269,10 +269,45 @@ def test_initial_input_distribution_matches_sampling(plant):
                                          ("horizon_schedule", ()),
                                          ("horizon_schedule", (10, 0)),
                                          ("horizon_schedule", (10.5,)),
-                                         ("horizon_schedule", 10)])
+                                         ("horizon_schedule", 10),
+                                         ("planning_std_scale", 0.0),
+                                         ("planning_std_scale", float("nan"))])
 def test_bad_options_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"LearnerOptions.{field}"):
         LearnerOptions(**{field: value})
+
+
+def test_planning_std_scale_widens_only_the_searched_distribution(plant, monkeypatch):
+    import tk_casadi.learner as learner_mod
+
+    seen = []
+    real = learner_mod.PolicySearch.solve
+
+    def spy(self, theta, m0, s0, rng):
+        seen.append(np.array(s0, dtype=float))
+        return real(self, theta, m0, s0, rng)
+
+    monkeypatch.setattr(learner_mod.PolicySearch, "solve", spy)
+    small = {**SMALL, "search": replace(SMALL["search"], max_iter=2)}
+    log = Learner(plant, LearnerOptions(episodes=1, planning_std_scale=2.0, **small)).run(
+        np.random.default_rng(0))
+    np.testing.assert_allclose(seen[0], 4.0 * plant.initial_cov)
+    np.testing.assert_array_equal(plant.initial_cov, models.load("cartpole_symbolic").initial_cov)
+    assert len(log.records) == 2
+
+
+def test_options_identity_leaves_out_later_options_at_their_default():
+    from dataclasses import asdict
+
+    from tk_casadi.learner import LATER_OPTIONS
+
+    base = LearnerOptions()
+    full = asdict(base)
+    assert set(LATER_OPTIONS) <= set(full)
+    assert base.identity() == {k: v for k, v in full.items() if k not in LATER_OPTIONS}
+    wide = LearnerOptions(planning_std_scale=1.5)
+    assert wide.identity()["planning_std_scale"] == 1.5
+    assert wide.identity() != base.identity()
 
 
 def test_run_needs_a_generator(plant):

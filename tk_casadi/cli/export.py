@@ -12,7 +12,6 @@ This is the CLI layer: plants are chosen here by name (``models.load``).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 from tk_casadi.errors import OptionError
@@ -28,7 +27,7 @@ def write_learn_outputs(args, plant, options, overrides: dict, log) -> None:
 
     if args.out:
         payload = {"plant": args.plant, "overrides": overrides, "seed": args.seed,
-                   "options": dataclasses.asdict(options), "episodes": log.summary(),
+                   "options": options.identity(), "episodes": log.summary(),
                    "theta": log.theta.tolist()}
         if log.model is not None:
             payload.update(run_record(log, plant))

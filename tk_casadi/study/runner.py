@@ -91,7 +91,7 @@ def run_config(config: StudyConfig, target: Target, algorithm: str, seed: int,
     """Everything that determines one run's numbers (hashed into its result file)."""
     return {"target": target.name, "plant": target.plant, "plant_params": plant_params,
             "algorithm": algorithm, "seed": int(seed), "episodes": config.episodes,
-            "options": dataclasses.asdict(options), "source": source_id}
+            "options": options.identity(), "source": source_id}
 
 
 def validate_run(record: dict, algorithm: str, seed: int, episodes: int) -> None:

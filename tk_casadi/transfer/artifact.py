@@ -215,7 +215,7 @@ def source_from_log(log: LearningLog, seed: int | None = None) -> SourceArtifact
     params = log.plant_params
     if dataclasses.is_dataclass(params):
         params = dataclasses.asdict(params)
-    opts = {} if log.options is None else dataclasses.asdict(log.options)
+    opts = {} if log.options is None else log.options.identity()
     return SourceArtifact(
         inputs=inputs, targets=targets, episode=episode, episode_rewards=log.rewards,
         log_hyp=np.array(log.model.log_hyp), theta=np.array(log.theta, float),

@@ -194,7 +194,7 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
         "algorithm": algorithm, "seed": seed, "episodes": episodes,
         "plant": plant.name,
         "plant_params": dataclasses.asdict(params) if dataclasses.is_dataclass(params) else {},
-        "options": dataclasses.asdict(opts),
+        "options": opts.identity(),
         "source": {"plant": source.plant_name, "plant_params": source.plant_params,
                    "seed": source.seed, "m": source.m},
         "naive_scale": None if scale is None else np.asarray(scale, float).tolist(),
