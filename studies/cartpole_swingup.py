@@ -34,8 +34,8 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import models  # noqa: E402
-from tk_casadi.learner import Learner, LearnerOptions  # noqa: E402
-from tk_casadi.results import load_result, write_result  # noqa: E402
+from tk_casadi.learner import Learner, LearnerOptions, run_episode  # noqa: E402
+from tk_casadi.results import config_hash, load_result, write_result  # noqa: E402
 from tk_casadi.search import SearchOptions  # noqa: E402
 
 TIP_TOLERANCE = 0.1  # m
@@ -138,6 +138,42 @@ def run_seed(seed: int, cfg: dict) -> dict:
     }
 
 
+def catch_rate(result: dict, cfg: dict, trials: int) -> int:
+    """From how many of ``trials`` fresh initial states the seed's final policy learns the
+    task (the :func:`learned` test on a whole episode): its robustness, of which the
+    seed's last episode is one draw. The starts come from their own generator
+    (``[seed, 7919]``), not from the learning run's."""
+    plant = models.load("cartpole")
+    learner = Learner(plant, build_options(cfg))
+    act = learner._controller(np.asarray(result["theta"], dtype=float))
+    rng = np.random.default_rng([int(result["seed"]), 7919])
+    steps = cfg["episode_steps"] or plant.episode_steps
+    return sum(learned(plant, run_episode(plant, rng, steps, act)[0]) for _ in range(trials))
+
+
+def catch_rates(results: list[dict], cfg: dict, trials: int, path: Path) -> dict:
+    """``{seed: caught}`` for every result, cached in ``path`` (validated: same seed
+    configurations and trials; recomputed otherwise)."""
+    want = {"trials": trials,
+            "seeds": {str(r["seed"]): config_hash(seed_config(cfg, r["seed"])) for r in results}}
+
+    def check(rec: dict) -> None:
+        for k in want["seeds"]:
+            if not 0 <= int(rec["caught"][k]) <= trials:
+                raise ValueError(f"seed {k}: caught out of range")
+
+    old = load_result(path, want, validate=check)
+    if old is not None:
+        return {int(k): int(v) for k, v in old["caught"].items()}
+    caught = {}
+    for r in results:
+        caught[int(r["seed"])] = catch_rate(r, cfg, trials)
+        print(f"seed {r['seed']}: final policy learns the task from {caught[r['seed']]} of "
+              f"{trials} initial states", flush=True)
+    write_result(path, {"caught": {str(k): v for k, v in caught.items()}}, want)
+    return caught
+
+
 def seed_config(cfg: dict, seed: int) -> dict:
     """The configuration one seed file is made by."""
     return {"study": "cartpole_swingup", "seed": seed, **cfg}
@@ -162,11 +198,14 @@ def check_seed_result(cfg: dict):
     return check
 
 
-def summarise(results: list[dict]) -> str:
-    """Target 1's per-seed table with the Wilson interval, and target 2's search times."""
+def summarise(results: list[dict], caught: dict | None = None, trials: int = 0) -> str:
+    """Target 1's per-seed table with the Wilson interval, and target 2's search times;
+    with ``caught`` (:func:`catch_rates`), each final policy's catch rate too."""
+    extra = " final policy learns from |" if caught else ""
     lines = ["| seed | reward per episode | learned at episode | still learned at the end | "
              "interaction to learn | policy search per episode | IPOPT iterations | "
-             "objective evaluations |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "objective evaluations |" + extra,
+             "| --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if caught else "")]
     for r in results:
         ep = r["first_learned_episode"]
         t = r["search_seconds"]
@@ -176,7 +215,8 @@ def summarise(results: list[dict]) -> str:
             f"{'-' if ep is None else str(r['interaction_seconds_to_learn']) + ' s'} | "
             f"{min(t):.1f}-{max(t):.1f} s | "
             f"{', '.join(str(i) for i in r['search_iterations'])} | "
-            f"{', '.join(str(i) for i in r['search_evaluations'])} |")
+            f"{', '.join(str(i) for i in r['search_evaluations'])} |"
+            + (f" {caught[r['seed']]} of {trials} starts |" if caught else ""))
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson_interval(k, n)
     lost = [r["seed"] for r in results
@@ -203,6 +243,15 @@ def summarise(results: list[dict]) -> str:
         f"median {np.median(iters):.0f} (range {iters.min()}-{iters.max()}); objective evaluations "
         f"median {np.median(evals):.0f} (range {evals.min()}-{evals.max()})",
     ]
+    if caught:
+        rates = np.array([caught[r["seed"]] / trials for r in results])
+        lo, hi = wilson_interval(int(sum(caught[r["seed"]] for r in results)), trials * n)
+        lines.append(
+            f"final policies, each run from {trials} fresh initial states: mean catch rate "
+            f"{rates.mean():.2f} (seeds {rates.min():.2f}-{rates.max():.2f}; pooled 95 % "
+            f"Wilson interval {lo:.2f}-{hi:.2f}, treating the {trials * n} episodes as one "
+            f"binomial sample); the chance that all {n} last episodes succeed given these "
+            f"policies is {np.prod(rates):.2f}")
     return "\n".join(lines)
 
 
@@ -279,10 +328,8 @@ def config_from_args(args: argparse.Namespace) -> dict:
                else {"planning_std_scale": args.planning_std_scale})}
 
 
-def main(argv: list[str] | None = None) -> int:
-    from tk_casadi.cli.common import limit_blas_threads
-
-    limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The study's command line, with ``--quick``'s sizes applied."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10,
                     help="how many seeds: FIRST_SEED .. FIRST_SEED + SEEDS - 1")
@@ -315,6 +362,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="extra IPOPT option (repeatable)")
     ap.add_argument("--planning-std-scale", type=float, default=1.0,
                     help="plan from the initial-state distribution with its std scaled by this")
+    ap.add_argument("--catch-trials", type=int, default=0,
+                    help="also run each seed's final policy from this many fresh initial "
+                         "states and report how often it learns the task")
     ap.add_argument("--out", default="results/cartpole_swingup")
     ap.add_argument("--plot-seed", type=int, default=None,
                     help="also plot that seed's predicted vs real trajectories")
@@ -324,6 +374,14 @@ def main(argv: list[str] | None = None) -> int:
         args.seeds, args.episodes, args.basis, args.max_iter = 1, 1, 5, 5
         args.horizon = args.episode_steps = 10
         args.out = args.out + "_quick"
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tk_casadi.cli.common import limit_blas_threads
+
+    limit_blas_threads()   # one BLAS thread unless OMP/OPENBLAS/MKL_NUM_THREADS say otherwise
+    args = parse_args(argv)
     cfg = config_from_args(args)
     build_options(cfg)  # bad settings fail here, before any seed runs
     out = Path(args.out)
@@ -339,8 +397,11 @@ def main(argv: list[str] | None = None) -> int:
         res = run_seed(seed, cfg)
         write_result(path, res, seed_config(cfg, seed))
         results.append(res)
+    caught = None
+    if args.catch_trials:
+        caught = catch_rates(results, cfg, args.catch_trials, out / "catch_rates.json")
     print()
-    print(summarise(results))
+    print(summarise(results, caught, args.catch_trials))
     try:
         import matplotlib
 

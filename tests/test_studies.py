@@ -26,6 +26,37 @@ def test_cartpole_swingup_quick_runs_and_resumes(tmp_path):
     assert "| seed |" in first.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "done earlier" in again.stdout
+    # the final policy's catch rate: computed once, cached with its configuration
+    catch = subprocess.run(cmd + ["--catch-trials", "3"], capture_output=True, text=True,
+                           env=env, timeout=300)
+    assert catch.returncode == 0, catch.stderr
+    assert "seed 0: final policy learns the task from" in catch.stdout
+    assert "mean catch rate" in catch.stdout and "of 3 starts |" in catch.stdout
+    saved = json.loads((Path(str(out) + "_quick") / "catch_rates.json").read_text())
+    assert saved["config"]["trials"] == 3 and 0 <= saved["caught"]["0"] <= 3
+    cached = subprocess.run(cmd + ["--catch-trials", "3"], capture_output=True, text=True,
+                            env=env, timeout=300)
+    assert cached.returncode == 0 and "learns the task from" not in cached.stdout
+    assert "mean catch rate" in cached.stdout
+
+
+def test_catch_rate_counts_the_episodes_that_learn(monkeypatch):
+    import numpy as np
+
+    import studies.cartpole_swingup as study
+
+    calls = []
+
+    def every_other(plant, states):
+        calls.append(np.asarray(states).shape)
+        return len(calls) % 2 == 1
+
+    monkeypatch.setattr(study, "learned", every_other)
+    cfg = study.config_from_args(study.parse_args(["--quick"]))
+    theta = np.zeros(study.Learner(study.models.load("cartpole"),
+                                   study.build_options(cfg)).policy.n_params)
+    assert study.catch_rate({"seed": 0, "theta": theta.tolist()}, cfg, 5) == 3
+    assert calls == [(cfg["episode_steps"] + 1, 4)] * 5  # whole episodes of the plant
 
 
 def test_cartpole_swingup_redoes_files_of_another_configuration_or_truncated(tmp_path):
