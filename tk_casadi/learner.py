@@ -16,7 +16,7 @@ import dataclasses
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -169,7 +169,7 @@ class LearnerOptions:
         (:data:`LATER_OPTIONS`) are left out while at their default: a file written
         before an option existed stays valid for runs that do not use it.
         """
-        d = asdict(self)
+        d = dataclasses.asdict(self)
         for name, default in LATER_OPTIONS.items():
             if d.get(name) == default:
                 del d[name]
