@@ -19,6 +19,7 @@ import scipy.linalg
 
 from tk_casadi.errors import NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
+from tk_casadi.gp.posterior import inverse_lower
 from tk_casadi.symbolic import ValueGradientCallback
 
 __all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient"]
@@ -43,17 +44,6 @@ def _lml_value(X: np.ndarray, y: np.ndarray, h: np.ndarray):
     a = scipy.linalg.cho_solve((L, True), y, check_finite=False)
     lml = -0.5 * float(y @ a) - float(np.log(np.diag(L)).sum()) - 0.5 * n * LOG_2PI
     return lml, (L, a, Kf, Z, sn2)
-
-
-def inverse_lower(L: np.ndarray) -> np.ndarray:
-    """The lower triangle of ``K^-1`` from the lower Cholesky factor ``L`` of ``K``
-    (LAPACK ``dpotri``; the strict upper triangle is that of ``L``, 0 for a cleaned one)."""
-    iK, info = scipy.linalg.lapack.dpotri(L, lower=1)
-    if info != 0:
-        raise NotPositiveDefiniteError(
-            "inverting the kernel matrix from its Cholesky factor failed"
-        )
-    return iK
 
 
 def _lml_gradient(parts) -> tuple[np.ndarray, np.ndarray]:

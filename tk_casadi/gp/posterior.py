@@ -16,10 +16,9 @@ import scipy.linalg
 
 from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import se_ard
-from tk_casadi.gp.likelihood import inverse_lower
 from tk_casadi.validation import check_finite
 
-__all__ = ["Posterior", "check_training_data", "posterior"]
+__all__ = ["Posterior", "check_training_data", "inverse_lower", "posterior"]
 
 
 def check_training_data(inputs, targets, log_hyp=None, min_points: int = 1):
@@ -63,6 +62,17 @@ def check_training_data(inputs, targets, log_hyp=None, min_points: int = 1):
             )
         check_finite("log_hyp", H)
     return X, Y, H
+
+
+def inverse_lower(L: np.ndarray) -> np.ndarray:
+    """The lower triangle of ``K^-1`` from the lower Cholesky factor ``L`` of ``K``
+    (LAPACK ``dpotri``; the strict upper triangle is that of ``L``, 0 for a cleaned one)."""
+    iK, info = scipy.linalg.lapack.dpotri(L, lower=1)
+    if info != 0:
+        raise NotPositiveDefiniteError(
+            "inverting the kernel matrix from its Cholesky factor failed"
+        )
+    return iK
 
 
 @dataclass(frozen=True)
