@@ -360,8 +360,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="IPOPT limited_memory_initialization (scalar1, scalar2, ...)")
     ap.add_argument("--ipopt", action="append", default=[], metavar="KEY=VALUE",
                     help="extra IPOPT option (repeatable)")
-    ap.add_argument("--planning-std-scale", type=float, default=1.0,
-                    help="plan from the initial-state distribution with its std scaled by this")
+    ap.add_argument("--planning-std-scale", type=float, default=1.5,
+                    help="plan from the initial-state distribution with its std scaled by "
+                         "this (1: PILCO's own; 1.5, the default, made the final policies "
+                         "catch the pole from 99 %% instead of 93 %% of the initial states)")
     ap.add_argument("--catch-trials", type=int, default=0,
                     help="also run each seed's final policy from this many fresh initial "
                          "states and report how often it learns the task")
