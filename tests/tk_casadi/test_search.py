@@ -125,8 +125,12 @@ def test_tiny_budget_warns_and_keeps_the_best_iterate(problem, options):
     assert res.status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert res.statuses and not any(s == "Solve_Succeeded" for s in res.statuses)
     assert res.expected_return >= res.initial_return
+    # 1e-8, as above: after one step the return (0.66) and NumPy's differ by ~1e-9
+    # absolute, which rounding-level changes elsewhere move (1.5e-9 and 1.7e-9 relative
+    # measured after a reordered sum and after the GP-fit changes); a wrong iterate
+    # would differ by orders of magnitude more
     np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
-                               rtol=1e-9)
+                               rtol=1e-8)
 
 
 # ---------------------------------------------------------------------- restarts
