@@ -145,7 +145,7 @@ def catch_rate(result: dict, cfg: dict, trials: int) -> int:
     (``[seed, 7919]``), not from the learning run's."""
     plant = models.load("cartpole")
     learner = Learner(plant, build_options(cfg))
-    act = learner._controller(np.asarray(result["theta"], dtype=float))
+    act = learner.controller(np.asarray(result["theta"], dtype=float))
     rng = np.random.default_rng([int(result["seed"]), 7919])
     steps = cfg["episode_steps"] or plant.episode_steps
     return sum(learned(plant, run_episode(plant, rng, steps, act)[0]) for _ in range(trials))
@@ -376,6 +376,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.seeds, args.episodes, args.basis, args.max_iter = 1, 1, 5, 5
         args.horizon = args.episode_steps = 10
         args.out = args.out + "_quick"
+    if args.catch_trials < 0:
+        ap.error(f"--catch-trials must be >= 0, got {args.catch_trials}")
     return args
 
 

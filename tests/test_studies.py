@@ -56,6 +56,8 @@ def test_catch_rate_counts_the_episodes_that_learn(monkeypatch):
     theta = np.zeros(study.Learner(study.models.load("cartpole"),
                                    study.build_options(cfg)).policy.n_params)
     assert study.catch_rate({"seed": 0, "theta": theta.tolist()}, cfg, 5) == 3
+    with pytest.raises(SystemExit):
+        study.parse_args(["--catch-trials", "-1"])
     assert calls == [(cfg["episode_steps"] + 1, 4)] * 5  # whole episodes of the plant
 
 

@@ -472,7 +472,7 @@ class Learner:
         for _ in range(rounds):
             t0 = time.perf_counter()
             if history:   # DAgger: the clone's own states, labelled by the expert
-                visited = [fly(self._controller(theta), 0.0) for _ in range(clone_flights)]
+                visited = [fly(self.controller(theta), 0.0) for _ in range(clone_flights)]
                 flights += clone_flights
                 history[-1]["clone_rewards"] = [v[2] for v in visited]
                 states = np.concatenate([states] + [v[0] for v in visited])
@@ -483,13 +483,16 @@ class Learner:
             theta = fit.theta
             history.append({"states": int(states.shape[0]), "error": fit.error,
                             "status": fit.status, "seconds": time.perf_counter() - t0})
-        clone = [fly(self._controller(theta), 0.0)[2] for _ in range(clone_flights)]
+        clone = [fly(self.controller(theta), 0.0)[2] for _ in range(clone_flights)]
         flights += clone_flights
         history[-1]["clone_rewards"] = clone
         return Imitation(theta=theta, rounds=history, expert_rewards=expert_rewards,
                          flights=flights, seconds=time.perf_counter() - t_start)
 
-    def _controller(self, theta):
+    def controller(self, theta) -> Callable[[np.ndarray], np.ndarray]:
+        """The state feedback ``x -> u`` of this learner's policy with parameters
+        ``theta`` (what :func:`run_episode` runs; e.g. to evaluate a learned policy from
+        other initial states)."""
         def act(x):
             return self.policy.action(theta, augmented_inputs(self.spec, x)[0])
         return act
@@ -542,7 +545,7 @@ class Learner:
             if theta.size != self.policy.n_params:
                 raise DataError(f"theta0 must have {self.policy.n_params} entries")
             t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self._controller(theta))
+            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
             self._record(records, episode=0, kind="given-policy", reward=float(R.sum()),
                          predicted_return=float("nan"), n_real=0, n_prototypes=0,
                          fit_seconds=0.0, search_seconds=0.0,
@@ -583,7 +586,7 @@ class Learner:
             t_search = time.perf_counter() - t0
             _, means, variances = search.return_function(theta, m0, s0)
             t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self._controller(theta))
+            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
             self._record(records, episode=len(records), kind="policy", reward=float(R.sum()),
                          predicted_return=res.expected_return,
                          n_real=n_rows - data.n_prototypes,

@@ -132,7 +132,7 @@ def test_random_starts_in_the_loop(plant):
 def test_policy_runs_the_logged_actions(small_run, plant):
     """Replaying the final policy reproduces its own episode (deterministic plant)."""
     rec = small_run.records[-1]
-    act = Learner(plant, LearnerOptions(**SMALL))._controller(small_run.theta)
+    act = Learner(plant, LearnerOptions(**SMALL)).controller(small_run.theta)
     x = plant.reset(np.random.default_rng(0), x0=rec.states[0])
     for t in range(len(rec.actions)):
         u = plant.clip_action(act(x))
