@@ -102,8 +102,6 @@ class Row:
     notes: list[str] = field(default_factory=list)
 
 
-
-
 def rounding_floor(data: DynamicsData, policy, spec: RolloutSpec, theta, m0, s0,
                    J: float) -> float:
     """Largest relative change of the NumPy return when the inducing inputs are summed in

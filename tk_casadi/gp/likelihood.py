@@ -108,16 +108,10 @@ class LMLCallback(ValueGradientCallback):
 
     def __init__(self, name: str, X: np.ndarray, y: np.ndarray):
         ca.Callback.__init__(self)
-        self._X, self._y = X, y
-        self._nh = X.shape[1] + 2
-        self._key: bytes | None = None
+        self._X = X
         self._lml = 0.0
-        self._parts = None
-        self._grad: np.ndarray | None = None
-        self._iK_lower: np.ndarray | None = None
-        self.n_value = 0
-        self.n_grad = 0
-        self.n_vars = self._nh
+        self.n_vars = X.shape[1] + 2
+        self.set_target(y)  # the target, an empty cache and zero counts
         self.construct(name, {})
 
     def set_target(self, y: np.ndarray) -> None:
@@ -127,7 +121,10 @@ class LMLCallback(ValueGradientCallback):
         if y.shape != (self._X.shape[0],):
             raise ValueError(f"target must have {self._X.shape[0]} entries, got {y.shape}")
         self._y = y
-        self._key, self._parts, self._grad, self._iK_lower = None, None, None, None
+        self._key: bytes | None = None
+        self._parts = None
+        self._grad: np.ndarray | None = None
+        self._iK_lower: np.ndarray | None = None
         self.n_value = 0
         self.n_grad = 0
 
@@ -152,7 +149,7 @@ class LMLCallback(ValueGradientCallback):
         if self._grad is None:
             self.n_grad += 1
             if self._parts is None:
-                self._grad = np.full(self._nh, np.nan)
+                self._grad = np.full(self.n_vars, np.nan)
             else:
                 self._grad, self._iK_lower = _lml_gradient(self._parts)
         return self._grad
