@@ -12,7 +12,11 @@ references run in the same process on the same data:
   bound is then only the penalty: L-BFGS-B has no general constraints), followed by
   :meth:`tk_casadi.gp.GPModel.from_data`, so that both sides end with a model and its
   posterior (``fit_gp`` returns one); minimum CPU time of ``--repeat`` fits each
-  (``time.process_time``: other jobs on the shared machine time-slice wall times);
+  (``time.process_time``: other jobs on the shared machine time-slice wall times); the
+  same with ``GPFitOptions(hessian="exact")``;
+* IPOPT's fixed cost: CPU time per iteration of IPOPT, with the fit's options, on an
+  objective that costs microseconds through the same kind of Callback, against L-BFGS-B's
+  per iteration on it (the floor that decides the fit's speed at small n);
 * prediction: ``predict_function`` and ``moments`` (cached CasADi Functions) vs plain
   NumPy written here.
 """
@@ -42,6 +46,7 @@ from tk_casadi.gp import (  # noqa: E402
     se_ard,
 )
 from tk_casadi.moments import gp_moments  # noqa: E402
+from tk_casadi.symbolic import ValueGradientCallback  # noqa: E402
 
 
 def best_cpu(fn, repeat: int) -> float:
@@ -118,6 +123,54 @@ def mx_ad_lml(X, y):
     return ca.Function("mx_lml", [h], [lml, ca.gradient(lml, h)])
 
 
+class _Quartic(ValueGradientCallback):
+    """``sum_i (i+1) x_i^2 / 2 - x_i + x_i^4 / 10``: an objective whose evaluation costs
+    next to nothing, to time IPOPT's and the Callback's own cost per iteration."""
+
+    def __init__(self, n_vars: int):
+        ca.Callback.__init__(self)
+        self.n_vars = n_vars
+        self.w = np.arange(1.0, n_vars + 1.0)
+        self.construct("quartic", {})
+
+    def value(self, x):
+        return float(0.5 * self.w @ x**2 - x.sum() + 0.1 * np.sum(x**4))
+
+    def gradient(self, x):
+        return self.w * x - 1.0 + 0.4 * x**3
+
+
+def ipopt_floor(n_vars: int, repeat: int):
+    """CPU seconds per iteration of IPOPT (the fit's settings: limited-memory Hessian,
+    history 20, extended augmented system, no SOC) and of L-BFGS-B on
+    :class:`_Quartic` with one linear constraint like the fit's SNR bound."""
+    cb = _Quartic(n_vars)
+    x = ca.MX.sym("x", n_vars)
+    solver = ca.nlpsol("floor", "ipopt", {"x": x, "f": cb(x), "g": x[-2] - x[-1]}, {
+        "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+        "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-8,
+        "ipopt.limited_memory_max_history": 20,
+        "ipopt.limited_memory_aug_solver": "extended", "ipopt.max_soc": 0,
+    })
+    x0 = np.full(n_vars, 3.0)
+
+    def run_ipopt():
+        solver(x0=x0, lbx=-5.0, ubx=5.0, lbg=-np.inf, ubg=3.0)
+
+    run_ipopt()
+    it_ipopt = int(solver.stats()["iter_count"])
+    t_ipopt = best_cpu(run_ipopt, repeat)
+
+    def fg(v):
+        return cb.value(v), cb.gradient(v)
+
+    res = scipy.optimize.minimize(fg, x0, jac=True, method="L-BFGS-B",
+                                  bounds=[(-5.0, 5.0)] * n_vars)
+    t_ref = best_cpu(lambda: scipy.optimize.minimize(
+        fg, x0, jac=True, method="L-BFGS-B", bounds=[(-5.0, 5.0)] * n_vars), repeat)
+    return t_ipopt / it_ipopt, it_ipopt, t_ref / res.nit, int(res.nit)
+
+
 # ------------------------------------------------------------------------------ main
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -181,6 +234,23 @@ def main() -> int:
         f"{sum(rep.gradient_evaluations)} gradients; SciPy: {nit} iterations, {nfev} "
         f"value+gradient evaluations; {rep.status}",
     ))
+    ex_opts = GPFitOptions(hessian="exact")
+    exact = fit_gp(X, Y, ex_opts)
+    t_ex = best_cpu(lambda: fit_gp(X, Y, ex_opts), args.repeat)
+    rex = exact.fit_report
+    rows.append((
+        "fit_gp, hessian='exact' (CPU)", t_ex, "SciPy L-BFGS-B + posterior", t_scipy,
+        f"objective {rex.objective.sum():.6g}; {sum(rex.iterations)} iterations, "
+        f"{sum(rex.lml_evaluations)} LML values, {sum(rex.hessian_evaluations)} Hessians; "
+        f"{rex.status}",
+    ))
+    t_it, it_ipopt, t_it_ref, it_ref = ipopt_floor(D + 2, args.repeat)
+    rows.append((
+        "IPOPT per iteration, free objective", t_it, "L-BFGS-B per iteration", t_it_ref,
+        f"{D + 2} variables, a quartic that costs microseconds, through the fit's "
+        f"Callback and IPOPT options: {it_ipopt} IPOPT, {it_ref} L-BFGS-B iterations "
+        "(the fixed cost of an IPOPT iteration, against which small fits are measured)",
+    ))
 
     # prediction
     post = model.posterior
@@ -218,6 +288,8 @@ def main() -> int:
          1e-6 * float(np.abs(g_np).max())),
         ("fit objective: IPOPT vs L-BFGS-B", abs(rep.objective.sum() - f_scipy),
          1e-3 * abs(f_scipy)),
+        ("fit objective: exact Hessian vs L-BFGS", abs(rex.objective.sum() - rep.objective.sum()),
+         1e-3 * abs(rep.objective.sum())),
         ("predict_function vs NumPy", float(err_pf), 1e-10),
         ("moments vs NumPy", float(err), 1e-8 * max(1.0, float(np.abs(Sn).max()))),
     ]

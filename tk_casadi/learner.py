@@ -170,15 +170,24 @@ class LearnerOptions:
         before an option existed stays valid for runs that do not use it.
         """
         d = dataclasses.asdict(self)
-        for name, default in LATER_OPTIONS.items():
-            if d.get(name) == default:
-                del d[name]
+        for path, default in LATER_OPTIONS.items():
+            *parents, name = path.split(".")
+            node = d
+            for key in parents:
+                node = node[key]
+            if node.get(name) == default:
+                del node[name]
         return d
 
 
-#: ``LearnerOptions`` fields added after result files were first written, with the
-#: defaults under which :meth:`LearnerOptions.identity` leaves them out
-LATER_OPTIONS = {"planning_std_scale": 1.0}
+#: ``LearnerOptions`` fields added after result files were first written (dotted paths
+#: for fields of nested options), with the defaults under which
+#: :meth:`LearnerOptions.identity` leaves them out
+LATER_OPTIONS = {
+    "planning_std_scale": 1.0,
+    "gp.hessian": "limited-memory",
+    "sparse_gp.gp.hessian": "limited-memory",
+}
 
 
 @dataclass(frozen=True)

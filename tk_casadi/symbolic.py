@@ -149,15 +149,55 @@ def flush_tiny(x, tiny: float = TINY):
     return x * (ca.fabs(x) >= tiny)
 
 
-class ValueGradientCallback(ca.Callback):
+def _read(buf) -> np.ndarray:
+    """A copy of a callback input buffer as a 1-D float array (the buffer lives only for
+    the call)."""
+    return np.frombuffer(buf, dtype=float).copy()
+
+
+class _BufferCallback(ca.Callback):
+    """A :class:`casadi.Callback` of one dense input ``x`` (plus inputs it ignores) and one
+    dense first output that reads and writes CasADi's memory directly
+    (``eval_buffer``), with ``eval`` for DM calls.
+
+    Subclasses define ``_compute(x) -> array`` (the first output, column-major) and the
+    sparsities; other outputs are structurally zero. The buffer path saves the DM
+    conversions of every call: measured on an 8-variable IPOPT problem whose objective costs
+    nothing, 0.69 -> 0.42 ms per iteration with an exact Hessian, 1.07 -> 0.80 ms with a
+    limited-memory one (one run each, the other core busy).
+    """
+
+    def has_eval_buffer(self):
+        return True
+
+    def eval_buffer(self, arg, res):
+        out = np.frombuffer(res[0], dtype=float)
+        out[:] = np.ravel(self._compute(_read(arg[0])), order="F")
+        return 0
+
+    def eval(self, arg):
+        x = np.array(arg[0], dtype=float).reshape(-1, order="F")
+        first = self.get_sparsity_out(0)
+        out = [ca.DM(np.reshape(self._compute(x), first.shape, order="F"))]
+        for i in range(1, self.get_n_out()):
+            sp = self.get_sparsity_out(i)
+            out.append(ca.DM(sp.size1(), sp.size2()))
+        return out
+
+
+class ValueGradientCallback(_BufferCallback):
     """A scalar function of ``n_vars`` variables evaluated in NumPy, whose Jacobian is its
     exact gradient (for IPOPT objectives such as the GP and FITC likelihoods).
 
     Subclasses set ``n_vars``, define ``value(x) -> float`` and ``gradient(x) -> (n_vars,)``
     for a 1-D ``x``, and call ``self.construct(name, opts)`` at the end of ``__init__``.
+    A subclass that also defines ``hessian(x) -> (n_vars, n_vars)`` (symmetric) and sets
+    ``has_hessian = True`` gets second derivatives too: the gradient's Jacobian is then
+    that Hessian, so IPOPT can run with ``hessian_approximation = exact``.
     """
 
     n_vars: int
+    has_hessian: bool = False
 
     def get_n_in(self):
         return 1
@@ -171,8 +211,8 @@ class ValueGradientCallback(ca.Callback):
     def get_sparsity_out(self, i):
         return ca.Sparsity.dense(1, 1)
 
-    def eval(self, arg):
-        return [self.value(np.array(arg[0], dtype=float).reshape(-1))]
+    def _compute(self, x):
+        return self.value(x)
 
     def has_jacobian(self):
         return True
@@ -182,7 +222,7 @@ class ValueGradientCallback(ca.Callback):
         return self._jacobian
 
 
-class _GradientCallback(ca.Callback):
+class _GradientCallback(_BufferCallback):
     """Jacobian of a :class:`ValueGradientCallback`: inputs ``(x, value)``, output
     ``(1, n_vars)``."""
 
@@ -203,6 +243,39 @@ class _GradientCallback(ca.Callback):
     def get_sparsity_out(self, i):
         return ca.Sparsity.dense(1, self._parent.n_vars)
 
-    def eval(self, arg):
-        x = np.array(arg[0], dtype=float).reshape(-1)
-        return [ca.DM(self._parent.gradient(x)).T]
+    def _compute(self, x):
+        return self._parent.gradient(x)
+
+    def has_jacobian(self):
+        return self._parent.has_hessian
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jacobian = _HessianCallback(name, self._parent, opts)  # keep a reference alive
+        return self._jacobian
+
+
+class _HessianCallback(_BufferCallback):
+    """Jacobian of :class:`_GradientCallback`: inputs ``(x, value, gradient)``, outputs the
+    Hessian ``(n_vars, n_vars)`` and the (structurally zero) Jacobian w.r.t. ``value``."""
+
+    def __init__(self, name: str, parent: ValueGradientCallback, opts):
+        ca.Callback.__init__(self)
+        self._parent = parent
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 3
+
+    def get_n_out(self):
+        return 2
+
+    def get_sparsity_in(self, i):
+        n = self._parent.n_vars
+        return (ca.Sparsity.dense(n, 1), ca.Sparsity(1, 1), ca.Sparsity(1, n))[i]
+
+    def get_sparsity_out(self, i):
+        n = self._parent.n_vars
+        return ca.Sparsity.dense(n, n) if i == 0 else ca.Sparsity(n, 1)
+
+    def _compute(self, x):
+        return self._parent.hessian(x)

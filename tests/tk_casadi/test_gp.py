@@ -18,6 +18,7 @@ from tk_casadi.gp import (
     fit_gp,
     initial_log_hyp,
     lml_and_gradient,
+    lml_hessian,
 )
 from tk_casadi.gp.likelihood import LMLCallback
 
@@ -59,6 +60,40 @@ def ref_lml_grad(X, y, h):
     dKs.append(2 * Kf)
     dKs.append(2 * np.exp(2 * h[D + 1]) * np.eye(n))
     return np.array([0.5 * np.trace(W @ dK) for dK in dKs])
+
+
+def ref_lml_hessian(X, y, h):
+    """``d^2 L / dh_i dh_j = 1/2 tr(W K_ij) - a^T K_i K^-1 K_j a + 1/2 tr(K^-1 K_i K^-1 K_j)``
+    with every first and second derivative of K built entry by entry."""
+    n, D = X.shape
+    p = D + 2
+    Kf = ref_kernel(X, X, h)
+    sn2 = np.exp(2 * h[D + 1])
+    iK = np.linalg.inv(Kf + sn2 * np.eye(n))
+    a = iK @ y
+    W = np.outer(a, a) - iK
+    S = np.empty((D, n, n))
+    for d in range(D):
+        for i in range(n):
+            for j in range(n):
+                S[d, i, j] = ((X[i, d] - X[j, d]) / np.exp(h[d])) ** 2
+    dK = [Kf * S[d] for d in range(D)] + [2 * Kf, 2 * sn2 * np.eye(n)]
+    H = np.empty((p, p))
+    for i in range(p):
+        for j in range(p):
+            if i < D and j < D:
+                Kij = Kf * S[i] * S[j] - (2 * Kf * S[i] if i == j else 0.0)
+            elif i < D and j == D or j < D and i == D:
+                Kij = 2 * Kf * S[min(i, j)]
+            elif i == j == D:
+                Kij = 4 * Kf
+            elif i == j == D + 1:
+                Kij = 4 * sn2 * np.eye(n)
+            else:
+                Kij = np.zeros((n, n))
+            H[i, j] = (0.5 * np.trace(W @ Kij) - a @ dK[i] @ iK @ dK[j] @ a
+                       + 0.5 * np.trace(iK @ dK[i] @ iK @ dK[j]))
+    return H
 
 
 def ref_predict(X, Y, H, x):
@@ -112,6 +147,54 @@ def test_lml_and_gradient_match_loop_reference_and_finite_differences():
         for e in np.eye(h.size)
     ])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("n, D", [(18, 3), (9, 1)])
+def test_lml_hessian_matches_loop_reference_and_finite_differences(n, D):
+    rng = np.random.default_rng(n)
+    X = rng.normal(size=(n, D))
+    y = np.sin(X.sum(1)) + 0.1 * rng.standard_normal(n)
+    h = np.r_[rng.normal(0.0, 0.3, D), 0.2, -1.2]
+    H = lml_hessian(X, y, h)
+    np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(H, ref_lml_hessian(X, y, h), rtol=1e-8, atol=1e-8)
+    eps = 1e-5
+    fd = np.column_stack([
+        (lml_and_gradient(X, y, h + eps * e)[1] - lml_and_gradient(X, y, h - eps * e)[1])
+        / (2 * eps)
+        for e in np.eye(h.size)
+    ])
+    np.testing.assert_allclose(H, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+
+
+def test_lml_callback_gives_casadi_the_exact_hessian():
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(16, 2))
+    y = np.cos(X[:, 1]) + 0.1 * rng.standard_normal(16)
+    h = ca.MX.sym("h", 4)
+    h0 = np.array([0.1, 0.4, -0.2, -2.0])
+    cb = LMLCallback("lml_hess", X, y, hessian=True)
+    f = ca.Function("f", [h], [ca.hessian(cb(h), h)[0]])
+    np.testing.assert_allclose(np.array(f(h0)), ref_lml_hessian(X, y, h0), rtol=1e-8,
+                               atol=1e-8)
+    assert cb.n_hess == 1
+    # without hessian=True CasADi has no second derivatives of the callback
+    plain = LMLCallback("lml_plain", X, y)
+    with pytest.raises(RuntimeError):
+        ca.Function("g", [h], [ca.hessian(plain(h), h)[0]])(h0)
+
+
+def test_lml_callback_buffer_and_dm_paths_agree():
+    """The callback reads CasADi's buffers (eval_buffer); DM calls go through eval."""
+    rng = np.random.default_rng(6)
+    X = rng.normal(size=(12, 2))
+    y = np.sin(X[:, 0]) + 0.1 * rng.standard_normal(12)
+    cb = LMLCallback("lml_buf", X, y, hessian=True)
+    h0 = np.array([0.3, -0.2, 0.1, -1.8])
+    assert cb.has_eval_buffer()
+    direct = [np.array(v).ravel() for v in cb.eval([ca.DM(h0)])]
+    through = float(ca.Function("f", [hs := ca.MX.sym("h", 4)], [cb(hs)])(h0))
+    assert direct[0][0] == through == pytest.approx(ref_lml(X, y, h0), rel=1e-10)
 
 
 def test_lml_callback_gives_casadi_the_exact_gradient():
@@ -185,6 +268,19 @@ def test_fit_improves_on_initial_point_and_is_a_local_optimum(fitted):
             step = 0.05 * rng.standard_normal(h.size)
             assert obj(h) <= obj(h + step) + 1e-6
         assert model.fit_report.success[a]
+
+
+def test_exact_hessian_fit_reaches_the_same_optimum(fitted):
+    X, Y, model = fitted
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FitWarning)
+        exact = fit_gp(X, Y, GPFitOptions(hessian="exact"))
+    rep, rep0 = exact.fit_report, model.fit_report
+    np.testing.assert_allclose(rep.objective, rep0.objective, rtol=1e-6)
+    np.testing.assert_allclose(exact.log_hyp, model.log_hyp, atol=1e-3)
+    assert all(k > 0 for k in rep.hessian_evaluations)
+    assert rep0.hessian_evaluations == (0,) * Y.shape[1]
+    assert sum(rep.iterations) < sum(rep0.iterations)  # Newton against L-BFGS
 
 
 def test_warm_start_from_optimum_stays_there(fitted):
@@ -353,6 +449,7 @@ def test_near_duplicate_inputs_with_tiny_noise_warn_and_stay_finite():
         ("max_points", 1),
         ("seed", -3),
         ("verbose", 1),
+        ("hessian", "bfgs"),
     ],
 )
 def test_bad_options_name_the_field(field, value):

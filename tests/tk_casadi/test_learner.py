@@ -303,11 +303,21 @@ def test_options_identity_leaves_out_later_options_at_their_default():
 
     base = LearnerOptions()
     full = asdict(base)
-    assert set(LATER_OPTIONS) <= set(full)
-    assert base.identity() == {k: v for k, v in full.items() if k not in LATER_OPTIONS}
+    assert set(k for k in LATER_OPTIONS if "." not in k) <= set(full)
+    expected = {k: v for k, v in full.items() if k not in LATER_OPTIONS}
+    expected["gp"] = {k: v for k, v in full["gp"].items() if k != "hessian"}
+    expected["sparse_gp"]["gp"] = dict(expected["gp"])
+    assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5
     assert wide.identity() != base.identity()
+    # a nested later option (GPFitOptions.hessian) enters only when it is not the default
+    exact = LearnerOptions(gp=GPFitOptions(hessian="exact"))
+    assert exact.identity()["gp"]["hessian"] == "exact"
+    assert "hessian" not in exact.identity()["sparse_gp"]["gp"]
+    assert exact.identity() != base.identity()
+    # the original dict is not modified through identity()
+    assert asdict(base)["gp"]["hessian"] == "limited-memory"
 
 
 def test_run_needs_a_generator(plant):

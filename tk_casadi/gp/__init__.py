@@ -21,7 +21,7 @@ The names below are the package's public interface.
 from tk_casadi.gp.fit import GPFitOptions, fit_gp, initial_log_hyp
 from tk_casadi.gp.fitc import FITC_RIDGE, SparsePosterior, fitc_lml_and_gradient, sparse_posterior
 from tk_casadi.gp.kernel import se_ard
-from tk_casadi.gp.likelihood import lml_and_gradient
+from tk_casadi.gp.likelihood import lml_and_gradient, lml_hessian
 from tk_casadi.gp.model import FitReport, GPModel
 from tk_casadi.gp.posterior import Posterior, check_training_data, posterior
 from tk_casadi.gp.sparse import (
@@ -49,6 +49,7 @@ __all__ = [
     "initial_log_hyp",
     "kmeans_inducing",
     "lml_and_gradient",
+    "lml_hessian",
     "posterior",
     "se_ard",
     "sparse_posterior",

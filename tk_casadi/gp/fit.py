@@ -31,8 +31,10 @@ are ordinary CasADi expressions. The alternative, CasADi AD through an MX graph 
 ``solve`` and ``log(det(K))``, was measured at n = 300, D = 6 (this machine, one run):
 value and gradient took 78-160 ms against 3-4 ms for the Callback, and ``det`` overflowed
 to ``-inf`` LML at signal std 30, noise std 3 (a valid point, LML -1208). So the Callback
-is used. IPOPT runs with a limited-memory Hessian (the Callback gives no second
-derivatives; an exact Hessian would need ``D+2`` extra n^3 solves per iteration).
+is used. IPOPT runs with a limited-memory Hessian by default. The Callback also has the
+exact Hessian (:func:`~tk_casadi.gp.lml_hessian`, ``GPFitOptions.hessian = "exact"``): it
+halves the iterations but costs ``D`` extra n^3 products per iteration, so it pays only
+for small n (measured in ``GPFitOptions.hessian``'s notes).
 
 Fit and prediction times, measured with ``python -m benchmarks.bench_gp`` (n = 300, D = 6,
 E = 4, one BLAS thread, on the 2-core development machine shared with other jobs; two runs,
@@ -113,6 +115,14 @@ class GPFitOptions:
     """Seed of the :class:`numpy.random.Generator` for restarts and subsets."""
     verbose: bool = False
     """Print IPOPT's log and a per-output summary."""
+    hessian: str = "limited-memory"
+    """IPOPT's Hessian of the LML: ``"limited-memory"`` (L-BFGS from the exact gradients)
+    or ``"exact"`` (the analytic Hessian, :func:`~tk_casadi.gp.lml_hessian`: Newton steps,
+    about half the iterations, but ``D`` extra ``n^3`` products per iteration). Measured
+    with ``python -m benchmarks.bench_gp`` (D = 6, E = 4): ``"exact"`` fits n = 40 in
+    about half the time, is even at n = 150 and 2.5 times slower at n = 300; see
+    docs/pilco_engine.md. In :func:`~tk_casadi.gp.fit_sparse_gp` it applies to the
+    initial full-GP fit only: the joint FITC fit has no analytic Hessian."""
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -128,6 +138,7 @@ class GPFitOptions:
         f.integer("max_points", minimum=2, optional=True)
         f.integer("seed", minimum=0, optional=True)
         f.boolean("verbose")
+        f.choice("hessian", ("limited-memory", "exact"))
 def _safe_std(A: np.ndarray) -> np.ndarray:
     s = A.std(0, ddof=1) if A.shape[0] > 1 else np.zeros(A.shape[1])
     return np.where(np.isfinite(s) & (s > 0.0), s, 1.0)
@@ -246,11 +257,12 @@ def fit_gp(
     log_std_x = np.log(_safe_std(X))
     log_std_y = np.log(_safe_std(Y))
     log_snr_max = float(np.log(opts.snr_max))
+    exact = opts.hessian == "exact"
     ipopt_opts = {
         "ipopt.print_level": 5 if opts.verbose else 0,
         "print_time": opts.verbose,
         "ipopt.sb": "yes",
-        "ipopt.hessian_approximation": "limited-memory",
+        "ipopt.hessian_approximation": opts.hessian,
         "ipopt.max_iter": int(opts.max_iter),
         # per training point (the LML is a sum over them): unscaled, the LML's rounding
         # noise (~1e-13 |LML|) exceeded the decrease a step at dual infeasibility 1e-4
@@ -259,26 +271,30 @@ def fit_gp(
         "ipopt.tol": float(opts.tol) * Xf.shape[0],
         "ipopt.acceptable_tol": float(opts.acceptable_tol) * Xf.shape[0],
         "ipopt.acceptable_iter": 5,
-        # measured at n = 300, D = 6, E = 4: 120 LML values + 82 gradients instead of
-        # 221 + 110 with IPOPT's default history of 6
-        "ipopt.limited_memory_max_history": 20,
-        # the L-BFGS update as extra rows of one KKT factorisation instead of IPOPT's
-        # default Sherman-Morrison solves (2 x history back-solves per iteration): the same
-        # steps up to rounding, 0.9 -> 0.65 ms of IPOPT's own time per iteration at n = 300
-        "ipopt.limited_memory_aug_solver": "extended",
         # no second-order correction steps: on the LML they cost an evaluation each and were
         # rejected (measured on 4 fits, n = 80-300: 439 -> 397 LML values, the same
         # iterations and optima)
         "ipopt.max_soc": 0,
     }
+    if not exact:
+        ipopt_opts.update({
+            # measured at n = 300, D = 6, E = 4: 120 LML values + 82 gradients instead of
+            # 221 + 110 with IPOPT's default history of 6
+            "ipopt.limited_memory_max_history": 20,
+            # the L-BFGS update as extra rows of one KKT factorisation instead of IPOPT's
+            # default Sherman-Morrison solves (2 x history back-solves per iteration): the
+            # same steps up to rounding, 0.9 -> 0.65 ms of IPOPT's own time per iteration
+            # at n = 300
+            "ipopt.limited_memory_aug_solver": "extended",
+        })
 
     H = np.empty((D + 2, E))
-    status, success, iters, kept, n_val, n_grad = [], [], [], [], [], []
+    status, success, iters, kept, n_val, n_grad, n_hess = [], [], [], [], [], [], []
     # the LML's last factorisation per output, for the posterior (when the fit used every point)
     factors: list | None = [] if Xf is X else None
     obj0, obj = np.empty(E), np.empty(E)
     # one NLP for all outputs: only the callback's target column and the bounds change
-    lml_cb = LMLCallback("lml", Xf, Yf[:, 0])
+    lml_cb = LMLCallback("lml", Xf, Yf[:, 0], hessian=exact)
     h = ca.MX.sym("h", D + 2)
     f_expr = -lml_cb(h) + hyp_penalty(h, log_std_x, opts)
     g_expr = h[D] - h[D + 1]
@@ -319,6 +335,7 @@ def fit_gp(
         kept.append(kept_a)
         n_val.append(lml_cb.n_value)
         n_grad.append(lml_cb.n_grad)
+        n_hess.append(lml_cb.n_hess)
         if not ok_a:
             warnings.warn(
                 f"GP output {a}: IPOPT returned '{st_a}' after {it_a} iterations; "
@@ -335,5 +352,6 @@ def fit_gp(
         objective_init=obj0, objective=obj, kept_initial=tuple(kept),
         lml_evaluations=tuple(n_val), gradient_evaluations=tuple(n_grad),
         n_fit_points=Xf.shape[0], seconds=time.perf_counter() - t_start,
+        hessian_evaluations=tuple(n_hess),
     )
     return GPModel(X, Y, H, fit_report=report, factors=factors)

@@ -22,7 +22,7 @@ from tk_casadi.gp.kernel import scaled, sq_dist
 from tk_casadi.gp.posterior import inverse_lower
 from tk_casadi.symbolic import ValueGradientCallback
 
-__all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient"]
+__all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient", "lml_hessian"]
 
 #: ``log(2 pi)``, the constant of the Gaussian log density.
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -69,6 +69,52 @@ def _lml_gradient(parts) -> tuple[np.ndarray, np.ndarray]:
     return grad, iK
 
 
+def _lml_hessian(parts, iK_lower: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """The exact Hessian ``d^2 L / dh dh^T`` (D+2, D+2) from the pieces of
+    :func:`_lml_value` and :func:`_lml_gradient` at the same point.
+
+    With ``W = a a^T - K^-1`` and ``K_i = dK/dh_i``,
+    ``H_ij = 1/2 tr(W K_ij) - a^T K_i K^-1 K_j a + 1/2 tr(K^-1 K_i K^-1 K_j)``. For the
+    SE-ARD kernel in log parameters ``K_d = K_f o S_d`` (``S_d`` the squared scaled
+    distances in dimension d), ``K_alpha = 2 K_f`` and ``K_noise = 2 sigma^2 I``; the
+    second derivatives are ``K_f o S_d o S_e`` less ``2 K_d`` on the diagonal,
+    ``2 K_d``, ``4 K_f`` and ``4 sigma^2 I``, so ``1/2 tr(W K_ij)`` is a sum over
+    ``W o K_f o S_d o S_e`` plus multiples of the gradient. The cost is dominated by the
+    D products ``K^-1 K_d`` (``K^-1 K_alpha = 2 (I - sigma^2 K^-1)`` needs none):
+    ``D n^3`` flops against the gradient's ``n^3 / 3``.
+    """
+    L, a, Kf, Z, sn2 = parts
+    n, D = Z.shape
+    p = D + 2
+    iK = iK_lower + iK_lower.T
+    iK.flat[:: n + 1] = np.diag(iK_lower)
+    S = (Z.T[:, :, None] - Z.T[:, None, :]) ** 2  # (D, n, n)
+    B = np.empty((p, n, n))  # K^-1 K_i
+    KS = np.empty((n, n))
+    V = np.empty((n, p))  # K_i a
+    for d in range(D):
+        np.multiply(Kf, S[d], out=KS)
+        np.matmul(iK, KS, out=B[d])
+        V[:, d] = KS @ a
+    B[D] = -2.0 * sn2 * iK
+    B[D].flat[:: n + 1] += 2.0
+    B[D + 1] = 2.0 * sn2 * iK
+    V[:, D] = 2.0 * (Kf @ a)
+    V[:, D + 1] = 2.0 * sn2 * a
+    Bf = B.reshape(p, -1)
+    T = Bf @ B.transpose(0, 2, 1).reshape(p, -1).T  # tr(K^-1 K_i K^-1 K_j)
+    Q = V.T @ (iK @ V)  # a^T K_i K^-1 K_j a
+    Sf = S.reshape(D, -1)
+    WK = (np.outer(a, a) - iK) * Kf
+    R = np.zeros((p, p))  # 1/2 tr(W K_ij)
+    R[:D, :D] = 0.5 * (Sf * WK.reshape(1, -1)) @ Sf.T - 2.0 * np.diag(grad[:D])
+    R[:D, D] = R[D, :D] = 2.0 * grad[:D]
+    R[D, D] = 2.0 * grad[D]
+    R[D + 1, D + 1] = 2.0 * grad[D + 1]
+    H = R - Q + 0.5 * T
+    return 0.5 * (H + H.T)
+
+
 def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
     """Log marginal likelihood of one SE-ARD GP and its exact gradient.
 
@@ -98,6 +144,17 @@ def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
     return lml, _lml_gradient(parts)[0]
 
 
+def lml_hessian(inputs, y, log_hyp_a) -> np.ndarray:
+    """The exact Hessian ``d^2 L / d log_hyp_a^2`` (D+2, D+2) of :func:`lml_and_gradient`'s
+    log marginal likelihood (same arguments and errors)."""
+    X = np.asarray(inputs, dtype=float)
+    yv = np.asarray(y, dtype=float).reshape(-1)
+    h = np.asarray(log_hyp_a, dtype=float).reshape(-1)
+    _, parts = _lml_value(X, yv, h)
+    grad, iK = _lml_gradient(parts)
+    return _lml_hessian(parts, iK, grad)
+
+
 class LMLCallback(ValueGradientCallback):
     """``h (D+2) -> LML(h)`` with an exact Jacobian, evaluated in NumPy/SciPy.
 
@@ -106,11 +163,12 @@ class LMLCallback(ValueGradientCallback):
     only, and for the gradient at the accepted point, whose factor is then reused.
     """
 
-    def __init__(self, name: str, X: np.ndarray, y: np.ndarray):
+    def __init__(self, name: str, X: np.ndarray, y: np.ndarray, *, hessian: bool = False):
         ca.Callback.__init__(self)
         self._X = X
         self._lml = 0.0
         self.n_vars = X.shape[1] + 2
+        self.has_hessian = bool(hessian)
         self.set_target(y)  # the target, an empty cache and zero counts
         self.construct(name, {})
 
@@ -125,8 +183,10 @@ class LMLCallback(ValueGradientCallback):
         self._parts = None
         self._grad: np.ndarray | None = None
         self._iK_lower: np.ndarray | None = None
+        self._hess: np.ndarray | None = None
         self.n_value = 0
         self.n_grad = 0
+        self.n_hess = 0
 
     def _at(self, h: np.ndarray) -> None:
         key = h.tobytes()
@@ -138,6 +198,7 @@ class LMLCallback(ValueGradientCallback):
                 self._lml, self._parts = -np.inf, None
             self._grad = None
             self._iK_lower = None
+            self._hess = None
             self._key = key
 
     def value(self, h: np.ndarray) -> float:
@@ -153,6 +214,18 @@ class LMLCallback(ValueGradientCallback):
             else:
                 self._grad, self._iK_lower = _lml_gradient(self._parts)
         return self._grad
+
+    def hessian(self, h: np.ndarray) -> np.ndarray:
+        """The exact Hessian at ``h`` (NaN where the kernel matrix is not positive definite);
+        used by CasADi when the callback was built with ``hessian=True``."""
+        grad = self.gradient(h)
+        if self._hess is None:
+            self.n_hess += 1
+            if self._parts is None:
+                self._hess = np.full((self.n_vars, self.n_vars), np.nan)
+            else:
+                self._hess = _lml_hessian(self._parts, self._iK_lower, grad)
+        return self._hess
 
     def factors_at(self, h: np.ndarray):
         """``(L, K^-1 y, lower triangle of K^-1 or None)`` computed at exactly ``h`` (the

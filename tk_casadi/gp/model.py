@@ -43,6 +43,8 @@ class FitReport:
     gradient_evaluations : LML gradients computed per output
     n_fit_points : number of training points used for fitting
     seconds : wall time of the whole fit
+    hessian_evaluations : LML Hessians computed per output (0 unless
+        ``GPFitOptions.hessian == "exact"``)
     """
 
     status: tuple[str, ...]
@@ -55,6 +57,7 @@ class FitReport:
     gradient_evaluations: tuple[int, ...]
     n_fit_points: int
     seconds: float
+    hessian_evaluations: tuple[int, ...] = ()
 
 
 def _readonly(A: np.ndarray) -> np.ndarray:
