@@ -9,7 +9,13 @@ Printed per solve: the predicted return reached, the best return after 50/100/15
 iterations (from the objective trace), IPOPT iterations, objective evaluations and CPU
 seconds.
 
+With ``--compare-gradient`` every solve is repeated with
+``SearchOptions(value_with_gradient=False)`` (IPOPT asks CasADi's gradient Function, which
+runs the forward pass again) and the line after it gives the CPU ratio of the two and
+whether they end at the same policy.
+
     python -m benchmarks.bench_search --seed 0 --episodes 2,4
+    python -m benchmarks.bench_search --variants scalar2-150 --episodes 1,4 --compare-gradient
     python -m benchmarks.bench_search --quick          # CI size
 """
 
@@ -61,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default="old,no-watchdog,scalar2-100,scalar2-150",
                     help=f"comma-separated, from {', '.join(VARIANTS)}")
     ap.add_argument("--basis", type=int, default=50)
+    ap.add_argument("--compare-gradient", action="store_true",
+                    help="repeat every solve with value_with_gradient=False and compare")
     ap.add_argument("--quick", action="store_true", help="CI size: tiny run, no conclusions")
     args = ap.parse_args(argv)
     plant = models.load("cartpole")
@@ -93,12 +101,16 @@ def main(argv: list[str] | None = None) -> int:
             if args.quick:
                 kw["max_iter"] = 5
             search = PolicySearch(data, learner.policy, learner.spec, SearchOptions(**kw))
+            plain = PolicySearch(data, learner.policy, learner.spec,
+                                 SearchOptions(**kw, value_with_gradient=False)) \
+                if args.compare_gradient else None
             rng = np.random.default_rng(1000 + k)  # the same starts for every variant
             for j in range(args.starts):
                 theta0 = search.random_start(rng, m0, s0)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", SearchWarning)
                     r = search.solve(theta0, m0, s0)
+                    r0 = None if plain is None else plain.solve(theta0, m0, s0)
                 best = np.maximum.accumulate(r.trace[0])
                 marks = [f"{best[min(i, best.size - 1)]:.2f}" for i in (50, 100, 150, 300)
                          if i <= kw["max_iter"]]
@@ -106,6 +118,13 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r.expected_return:6.2f}  best at 50/100/150/300 it: "
                       f"{', '.join(marks):24s} it {r.iterations:3d}  ev {r.evaluations:4d}  "
                       f"CPU {r.cpu_time:5.1f} s", flush=True)
+                if r0 is not None:
+                    same = np.array_equal(r.theta, r0.theta)
+                    print(f"    value with gradient: CPU {r.cpu_time:.2f} s against CasADi's "
+                          f"gradient Function {r0.cpu_time:.2f} s, ratio "
+                          f"{r.cpu_time / r0.cpu_time:.2f}; same policy: "
+                          f"{'yes, bit for bit' if same else 'no'} (returns "
+                          f"{r.expected_return!r} and {r0.expected_return!r})", flush=True)
     return 0
 
 

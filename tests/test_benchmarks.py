@@ -41,16 +41,19 @@ def test_bench_gp_small(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "GP benchmark: n = 100" in proc.stdout
     assert "time [ms]" in proc.stdout and "ratio" in proc.stdout
-    assert proc.stdout.count(") ok") == 5 and "FAILED" not in proc.stdout
+    assert proc.stdout.count(") ok") == 6 and "FAILED" not in proc.stdout
+    assert "fit_gp, hessian='exact'" in proc.stdout and "IPOPT per iteration" in proc.stdout
 
 
 def test_bench_search_quick(tmp_path):
-    proc = _run(["-m", "benchmarks.bench_search", "--quick"], tmp_path, 120)
+    proc = _run(["-m", "benchmarks.bench_search", "--quick", "--compare-gradient"], tmp_path,
+                120)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     out = proc.stdout
     assert "with the old settings: rewards" in out
     for name in ("old", "no-watchdog", "scalar2-100", "scalar2-150"):
         assert f" {name} " in out
+    assert out.count("value with gradient: CPU") == 4 and "same policy: " in out
 
 
 def test_bench_sparse_quick(tmp_path):

@@ -187,6 +187,7 @@ LATER_OPTIONS = {
     "planning_std_scale": 1.0,
     "gp.hessian": "limited-memory",
     "sparse_gp.gp.hessian": "limited-memory",
+    "search.value_with_gradient": True,
 }
 
 

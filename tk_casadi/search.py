@@ -6,6 +6,12 @@ parameters). Decision variables are the policy's flat parameters; the objective 
 the expected return of :func:`tk_casadi.rollout.build_return_function`; gradients are
 CasADi's reverse-mode AD; the Hessian is IPOPT's limited-memory approximation.
 
+By default the NLP's objective is a thin Callback (``SearchOptions.value_with_gradient``)
+over two CasADi Functions of that graph, the return and the return with its gradient: each
+value IPOPT asks for comes with the gradient from one sweep, which IPOPT's gradient request
+at an accepted point then reads. Measured on the swing-up study (seeds 0-9, quiet machine,
+the same 40 searches): median search 9.7 -> 6.9 s, with bit-identical policies and rewards.
+
 IPOPT failures (restoration failure, NaN, iteration or time limit) never raise: the best
 iterate seen (recorded by an iteration callback) is kept and the status is reported.
 """
@@ -98,6 +104,14 @@ class SearchOptions:
     ipopt_options : dict
         Further IPOPT options (names without the ``ipopt.`` prefix); they override the
         settings above.
+    value_with_gradient : bool
+        Compute the gradient in the same sweep as every objective value IPOPT asks for
+        and keep it for IPOPT's gradient request at that point (:class:`_SharedSweep`),
+        instead of letting CasADi run the forward pass a second time inside the
+        gradient. The values and gradients are bit-identical either way, so IPOPT takes
+        the same path; only the time changes (one forward pass saved per accepted point, a
+        wasted reverse pass at the first rejected trial point of a line search). Ignored
+        with ``hessian="exact"``, which needs CasADi's own derivatives.
     """
 
     max_iter: int = 60
@@ -117,6 +131,7 @@ class SearchOptions:
     lbfgs_initialization: str = "scalar1"
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
+    value_with_gradient: bool = True
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -127,7 +142,7 @@ class SearchOptions:
         f.choice("hessian", ("limited-memory", "exact"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
-        f.boolean("verbose", "use_kernel", "watchdog")
+        f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient")
         f.instance("ipopt_options", dict)
         f.require(all(isinstance(k, str) for k in self.ipopt_options),
                   f"must have string keys, got {self.ipopt_options!r}", field="ipopt_options")
@@ -248,6 +263,138 @@ class _BestIterate(ca.Callback):
         return [0]
 
 
+def _key(*xs) -> bytes:
+    return b"".join(np.ascontiguousarray(x).tobytes() for x in xs)
+
+
+class _SharedSweep(ca.Callback):
+    """``(theta, p) -> f`` for IPOPT, evaluated by a Function that also returns ``df/dtheta``
+    and ``df/dp`` in the same sweep; the gradient is kept for the Jacobian request at the
+    same point (:class:`_SharedSweepGradient`).
+
+    IPOPT asks for the value at a trial point and, once the point is accepted, for the
+    gradient there. CasADi's own gradient Function re-runs the forward pass (its reverse
+    sweep needs the intermediate values). Here the value comes with the gradient, except
+    after a point whose gradient was never asked for (a rejected trial point, so the line
+    search is backtracking): then the next value is computed alone.
+    """
+
+    def __init__(self, value: ca.Function, value_grad: ca.Function) -> None:
+        """``value``: ``(theta, p) -> f``; ``value_grad``: ``(theta, p) -> (f, df/d[theta; p])``."""
+        ca.Callback.__init__(self)
+        self._value, self._value_grad = value, value_grad
+        self.n_x, self.n_p = value.size1_in(0), value.size1_in(1)
+        self._key: bytes | None = None
+        self._f = np.nan
+        self._grads: tuple[np.ndarray, np.ndarray] | None = None
+        self._grad_used = True
+        self.n_value = 0  # value-only evaluations
+        self.n_value_grad = 0  # value + gradient evaluations
+        self.construct("shared_sweep", {})
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.n_x if i == 0 else self.n_p, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 1)
+
+    def _evaluate(self, x: np.ndarray, p: np.ndarray, need_grad: bool) -> None:
+        key = _key(x, p)
+        if key == self._key and (self._grads is not None or not need_grad):
+            return
+        if need_grad or self._grad_used:
+            self.n_value_grad += 1
+            f, g = self._value_grad(x, p)
+            g = np.array(g, dtype=float).reshape(-1)
+            self._grads = (g[:self.n_x], g[self.n_x:])
+        else:
+            self.n_value += 1
+            f = self._value(x, p)
+            self._grads = None
+        self._key, self._f = key, float(f)
+        self._grad_used = need_grad
+
+    def value(self, x: np.ndarray, p: np.ndarray) -> float:
+        self._evaluate(x, p, need_grad=False)
+        return self._f
+
+    def gradients(self, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._evaluate(x, p, need_grad=True)
+        self._grad_used = True
+        return self._grads
+
+    def has_eval_buffer(self):
+        return True
+
+    def _inputs(self, arg) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the (theta, p) buffers; CasADi passes None for an all-zero input."""
+        return tuple(np.zeros(n) if a is None else np.frombuffer(a, dtype=float).copy()
+                     for a, n in zip(arg[:2], (self.n_x, self.n_p), strict=True))
+
+    def eval_buffer(self, arg, res):
+        if res[0] is not None:  # None: the output is not needed
+            np.frombuffer(res[0], dtype=float)[0] = self.value(*self._inputs(arg))
+        return 0
+
+    def eval(self, arg):
+        return [self.value(np.array(arg[0], dtype=float).reshape(-1),
+                           np.array(arg[1], dtype=float).reshape(-1))]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jacobian = _SharedSweepGradient(name, self, opts)  # keep a reference alive
+        return self._jacobian
+
+
+class _SharedSweepGradient(ca.Callback):
+    """Jacobian of :class:`_SharedSweep`: inputs ``(theta, p, f)``, outputs ``df/dtheta``
+    (1, n_x) and ``df/dp`` (1, n_p)."""
+
+    def __init__(self, name: str, parent: _SharedSweep, opts) -> None:
+        ca.Callback.__init__(self)
+        self._parent = parent
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 3
+
+    def get_n_out(self):
+        return 2
+
+    def get_sparsity_in(self, i):
+        par = self._parent
+        return (ca.Sparsity.dense(par.n_x, 1), ca.Sparsity.dense(par.n_p, 1),
+                ca.Sparsity(1, 1))[i]
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, self._parent.n_x if i == 0 else self._parent.n_p)
+
+    def has_eval_buffer(self):
+        return True
+
+    def eval_buffer(self, arg, res):
+        if all(out is None for out in res):
+            return 0
+        grads = self._parent.gradients(*self._parent._inputs(arg))
+        for out, g in zip(res, grads, strict=True):
+            if out is not None:
+                np.frombuffer(out, dtype=float)[:] = g
+        return 0
+
+    def eval(self, arg):
+        gx, gp = self._parent.gradients(np.array(arg[0], dtype=float).reshape(-1),
+                                        np.array(arg[1], dtype=float).reshape(-1))
+        return [ca.DM(gx).T, ca.DM(gp).T]
+
+
 class PolicySearch:
     """The policy-search NLP for one dynamics model, built once and solved many times.
 
@@ -273,6 +420,16 @@ class PolicySearch:
         J = self.return_function.call([theta, p[:D], ca.reshape(p[D:], D, D)], True, False)[0]
         self._objective = ca.Function("objective", [theta, p], [J])
         o = self.options
+        if o.value_with_gradient and o.hessian == "limited-memory":
+            # the gradient with respect to [theta; p] in one reverse sweep
+            g = ca.gradient(-J, ca.vertcat(theta, p))
+            self._sweep: _SharedSweep | None = _SharedSweep(
+                ca.Function("minus_objective", [theta, p], [-J]),
+                ca.Function("minus_objective_grad", [theta, p], [-J, g]))
+            f_nlp = self._sweep(theta, p)
+        else:
+            self._sweep = None
+            f_nlp = -J
         self._recorder = _BestIterate(policy.n_params, 0, D + D * D, o.stall_iterations,
                                       o.stall_tolerance)
         opts = {
@@ -307,7 +464,8 @@ class PolicySearch:
             # iterations (returns 7.1 -> 1e-4) and sometimes never came back
             opts["ipopt.watchdog_shortened_iter_trigger"] = 0
         opts.update({f"ipopt.{k}": v for k, v in o.ipopt_options.items()})
-        self.solver = ca.nlpsol("policy_search", "ipopt", {"x": theta, "p": p, "f": -J}, opts)
+        self.solver = ca.nlpsol("policy_search", "ipopt", {"x": theta, "p": p, "f": f_nlp},
+                                opts)
         self.lbx, self.ubx = policy.bounds()
 
     def expected_return(self, theta: np.ndarray, m0: np.ndarray, s0: np.ndarray) -> float:

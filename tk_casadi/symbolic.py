@@ -151,7 +151,7 @@ def flush_tiny(x, tiny: float = TINY):
 
 def _read(buf) -> np.ndarray:
     """A copy of a callback input buffer as a 1-D float array (the buffer lives only for
-    the call)."""
+    the call; CasADi passes None for an all-zero input, handled by the caller)."""
     return np.frombuffer(buf, dtype=float).copy()
 
 
@@ -171,8 +171,10 @@ class _BufferCallback(ca.Callback):
         return True
 
     def eval_buffer(self, arg, res):
-        out = np.frombuffer(res[0], dtype=float)
-        out[:] = np.ravel(self._compute(_read(arg[0])), order="F")
+        if res[0] is None:  # the output is not needed
+            return 0
+        x = np.zeros(self.get_sparsity_in(0).nnz()) if arg[0] is None else _read(arg[0])
+        np.frombuffer(res[0], dtype=float)[:] = np.ravel(self._compute(x), order="F")
         return 0
 
     def eval(self, arg):

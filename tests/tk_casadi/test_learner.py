@@ -307,6 +307,7 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     expected = {k: v for k, v in full.items() if k not in LATER_OPTIONS}
     expected["gp"] = {k: v for k, v in full["gp"].items() if k != "hessian"}
     expected["sparse_gp"]["gp"] = dict(expected["gp"])
+    expected["search"] = {k: v for k, v in full["search"].items() if k != "value_with_gradient"}
     assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5

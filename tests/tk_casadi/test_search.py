@@ -269,6 +269,63 @@ def test_stall_stop_ends_where_the_trace_says(problem):
     assert res.expected_return == best[stop]
 
 
+def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search):
+    """The NLP objective's value and gradient equal CasADi's AD of the return (and central
+    differences); a gradient request at the last value's point costs no evaluation, and
+    after a point whose gradient was never asked for the next value is computed alone."""
+    import casadi as ca
+
+    data, policy, spec, theta0 = problem
+    sweep = search._sweep
+    assert sweep is not None
+    p = search._p(M0, S0)
+    th, pp = ca.MX.sym("th", theta0.size), ca.MX.sym("pp", p.size)
+    J = search._objective(th, pp)
+    ad = ca.Function("ad", [th, pp], [-J, ca.gradient(-J, th), ca.gradient(-J, pp)])
+    f_ad, gx_ad, gp_ad = (np.array(v, dtype=float).ravel() for v in ad(theta0, p))
+    nv, nvg = sweep.n_value, sweep.n_value_grad
+    assert sweep.value(theta0, p) == pytest.approx(f_ad[0], rel=1e-9)  # rounding only
+    gx, gp = sweep.gradients(theta0, p)
+    assert (sweep.n_value, sweep.n_value_grad) == (nv, nvg + 1)  # one sweep for both
+    np.testing.assert_allclose(gx, gx_ad, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gp, gp_ad, rtol=1e-9, atol=1e-12)
+    # central differences of the plain return; the return's own rounding noise (~1e-10
+    # here, and the Callback's two Functions differ by as much) rules out steps below 1e-4
+    eps = 1e-4
+    for i in (0, theta0.size // 2, theta0.size - 1):
+        e = np.zeros(theta0.size)
+        e[i] = eps
+        fd = -float(search._objective(theta0 + e, p) - search._objective(theta0 - e, p)) / (
+            2 * eps)
+        assert fd == pytest.approx(gx[i], rel=1e-3, abs=1e-6)
+    # through CasADi, as IPOPT calls it: the Jacobian Callback reads the same cache
+    f_cb = ca.Function("cb", [th, pp], [sweep(th, pp), ca.gradient(sweep(th, pp), th)])
+    x1 = theta0 + 0.01
+    v1, g1 = f_cb(x1, p)
+    np.testing.assert_allclose(np.array(g1).ravel(), np.array(
+        ad(x1, p)[1]).ravel(), rtol=1e-9, atol=1e-12)
+    # a value whose gradient is never asked for (a rejected trial point) ...
+    sweep.value(x1 + 0.02, p)
+    before = (sweep.n_value, sweep.n_value_grad)
+    sweep.value(x1 + 0.01, p)  # ... makes the next value a value-only evaluation
+    assert (sweep.n_value, sweep.n_value_grad) == (before[0] + 1, before[1])
+    sweep.gradients(x1 + 0.01, p)  # whose gradient then needs a sweep of its own
+    assert sweep.n_value_grad == before[1] + 1
+
+
+def test_shared_sweep_solves_as_casadis_own_gradient(problem, first_result):
+    """The same solve without the shared sweep (CasADi's gradient Function) ends at the
+    same point: the two evaluate the same closed forms and differ by rounding only."""
+    data, policy, spec, theta0 = problem
+    plain = PolicySearch(data, policy, spec,
+                         SearchOptions(max_iter=MAX_ITER, value_with_gradient=False))
+    assert plain._sweep is None
+    res = solve_quietly(plain, theta0)
+    assert res.iterations == first_result.iterations
+    np.testing.assert_allclose(res.expected_return, first_result.expected_return, rtol=1e-8)
+    np.testing.assert_allclose(res.theta, first_result.theta, rtol=1e-6, atol=1e-8)
+
+
 def test_ipopt_options_override(problem):
     data, policy, spec, theta0 = problem
     opts = SearchOptions(max_iter=20, ipopt_options={"max_iter": 2})
