@@ -36,26 +36,16 @@ exact Hessian (:func:`~tk_casadi.gp.lml_hessian`, ``GPFitOptions.hessian = "exac
 halves the iterations but costs ``D`` extra n^3 products per iteration, so it pays only
 for small n (measured in ``GPFitOptions.hessian``'s notes).
 
-Fit and prediction times, measured with ``python -m benchmarks.bench_gp`` (n = 300, D = 6,
-E = 4, one BLAS thread, on the 2-core development machine shared with other jobs; two runs,
-first run shown, ratios of both; the references run in the same process on the same data):
-
-==========================================  ========  ===========================  =======
-what                                        ours      reference                    ratio
-==========================================  ========  ===========================  =======
-LML + gradient, one output (Callback)       2.8 ms    MX AD (``solve``, ``det``)   0.02
-``fit_gp``, 4 outputs (IPOPT, 67 iter.)     0.35 s    L-BFGS-B + posterior (CPU)   1.25-1.33
-``predict_function``, one point             0.60 ms   NumPy                        2.2-2.3
-``predict``, batch of 100 (NumPy path)      2.8 ms    NumPy                        0.9-1.0
-``moments``, cached Function, one input     10.5 ms   NumPy moment matching        1.5
-``GPModel.from_data`` (posterior, 4 outs)   25 ms
-==========================================  ========  ===========================  =======
-
-IPOPT and L-BFGS-B reach the same objective (-942.51); IPOPT needs 103 LML values and 71
-gradients against SciPy's 89 value+gradient pairs, plus its own ~0.5 ms per iteration
-(fit rows: three later runs with tolerances per training point, see ``GPFitOptions.tol``;
-before, 1.45x). With IPOPT's default L-BFGS history of 6 it took 221 values and 110
-gradients, so the history is set to 20.
+Fit times, measured with ``taskset -c 0 python -m benchmarks.bench_gp --n N --repeat 7``
+(D = 6, E = 4, one BLAS thread, minimum CPU time of 7 fits, on the 2-core development
+machine with the other job paused; the reference runs in the same process on the same
+data): ``fit_gp`` against SciPy's L-BFGS-B on the same penalised objective plus the
+posterior, 3.31x at n = 40, 1.35x at n = 150, 0.95x at n = 300; with ``hessian="exact"``
+1.70x, 2.06x and 2.37x. IPOPT and L-BFGS-B reach the same objectives (n = 300: 64 IPOPT
+iterations, 90 LML values and 68 gradients against 65 iterations and 88 value + gradient
+pairs). Below n = 300 IPOPT's own cost per iteration dominates: the benchmark times it
+on an objective that costs nothing, 0.34-0.62 ms against 0.04-0.08 ms for L-BFGS-B.
+The settings that got there (each measured) are commented where they are set below.
 """
 
 from __future__ import annotations
@@ -120,8 +110,8 @@ class GPFitOptions:
     or ``"exact"`` (the analytic Hessian, :func:`~tk_casadi.gp.lml_hessian`: Newton steps,
     about half the iterations, but ``D`` extra ``n^3`` products per iteration). Measured
     with ``python -m benchmarks.bench_gp`` (D = 6, E = 4): ``"exact"`` fits n = 40 in
-    about half the time, is even at n = 150 and 2.5 times slower at n = 300; see
-    docs/pilco_engine.md. In :func:`~tk_casadi.gp.fit_sparse_gp` it applies to the
+    about half the time, is 1.2-1.5 times slower at n = 150 and 2.5 times slower at
+    n = 300; see docs/pilco_engine.md. In :func:`~tk_casadi.gp.fit_sparse_gp` it applies to the
     initial full-GP fit only: the joint FITC fit has no analytic Hessian."""
 
     def __post_init__(self) -> None:
