@@ -108,10 +108,12 @@ class SearchOptions:
         Compute the gradient in the same sweep as every objective value IPOPT asks for
         and keep it for IPOPT's gradient request at that point (:class:`_SharedSweep`),
         instead of letting CasADi run the forward pass a second time inside the
-        gradient. The values and gradients are bit-identical either way, so IPOPT takes
-        the same path; only the time changes (one forward pass saved per accepted point, a
-        wasted reverse pass at the first rejected trial point of a line search). Ignored
-        with ``hessian="exact"``, which needs CasADi's own derivatives.
+        gradient. It saves one forward pass per accepted point and wastes a reverse pass
+        at the first rejected trial point of a line search. The values equal the plain
+        return's up to rounding (about 1e-9 relative, from the compiled routine's
+        derivative branch); on the swing-up study IPOPT took the same path either way
+        (bit-identical policies and rewards on seeds 0-9). Ignored with
+        ``hessian="exact"``, which needs CasADi's own derivatives.
     """
 
     max_iter: int = 60
