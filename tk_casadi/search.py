@@ -35,6 +35,7 @@ from tk_casadi.rollout import (
     augmented_moments,
     build_return_function,
 )
+from tk_casadi.symbolic import BufferCallback, FunctionCallback
 from tk_casadi.validation import Fields, check_covariance, check_finite
 
 __all__ = ["PolicySearch", "SearchOptions", "SearchResult"]
@@ -106,7 +107,7 @@ class SearchOptions:
         settings above.
     value_with_gradient : bool
         Compute the gradient in the same sweep as every objective value IPOPT asks for
-        and keep it for IPOPT's gradient request at that point (:class:`_SharedSweep`),
+        and keep it for IPOPT's gradient request at that point (``_SharedSweep``),
         instead of letting CasADi run the forward pass a second time inside the
         gradient. It saves one forward pass per accepted point and wastes a reverse pass
         at the first rejected trial point of a line search. The values equal the plain
@@ -269,10 +270,10 @@ def _key(*xs) -> bytes:
     return b"".join(np.ascontiguousarray(x).tobytes() for x in xs)
 
 
-class _SharedSweep(ca.Callback):
+class _SharedSweep(BufferCallback):
     """``(theta, p) -> f`` for IPOPT, evaluated by a Function that also returns ``df/dtheta``
     and ``df/dp`` in the same sweep; the gradient is kept for the Jacobian request at the
-    same point (:class:`_SharedSweepGradient`).
+    same point.
 
     IPOPT asks for the value at a trial point and, once the point is accepted, for the
     gradient there. CasADi's own gradient Function re-runs the forward pass (its reverse
@@ -286,6 +287,8 @@ class _SharedSweep(ca.Callback):
         ca.Callback.__init__(self)
         self._value, self._value_grad = value, value_grad
         self.n_x, self.n_p = value.size1_in(0), value.size1_in(1)
+        self.sparsity_in = (ca.Sparsity.dense(self.n_x, 1), ca.Sparsity.dense(self.n_p, 1))
+        self.sparsity_out = (ca.Sparsity.dense(1, 1),)
         self._key: bytes | None = None
         self._f = np.nan
         self._grads: tuple[np.ndarray, np.ndarray] | None = None
@@ -293,18 +296,6 @@ class _SharedSweep(ca.Callback):
         self.n_value = 0  # value-only evaluations
         self.n_value_grad = 0  # value + gradient evaluations
         self.construct("shared_sweep", {})
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.n_x if i == 0 else self.n_p, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1)
 
     def _evaluate(self, x: np.ndarray, p: np.ndarray, need_grad: bool) -> None:
         key = _key(x, p)
@@ -331,70 +322,19 @@ class _SharedSweep(ca.Callback):
         self._grad_used = True
         return self._grads
 
-    def has_eval_buffer(self):
-        return True
-
-    def _inputs(self, arg) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of the (theta, p) buffers; CasADi passes None for an all-zero input."""
-        return tuple(np.zeros(n) if a is None else np.frombuffer(a, dtype=float).copy()
-                     for a, n in zip(arg[:2], (self.n_x, self.n_p), strict=True))
-
-    def eval_buffer(self, arg, res):
-        if res[0] is not None:  # None: the output is not needed
-            np.frombuffer(res[0], dtype=float)[0] = self.value(*self._inputs(arg))
-        return 0
-
-    def eval(self, arg):
-        return [self.value(np.array(arg[0], dtype=float).reshape(-1),
-                           np.array(arg[1], dtype=float).reshape(-1))]
+    def evaluate(self, x, p):
+        return (self.value(x, p),)
 
     def has_jacobian(self):
         return True
 
     def get_jacobian(self, name, inames, onames, opts):
-        self._jacobian = _SharedSweepGradient(name, self, opts)  # keep a reference alive
+        # inputs (theta, p, nominal f), outputs df/dtheta (1, n_x) and df/dp (1, n_p)
+        self._jacobian = FunctionCallback(
+            name, self.sparsity_in + (ca.Sparsity(1, 1),),
+            (ca.Sparsity.dense(1, self.n_x), ca.Sparsity.dense(1, self.n_p)),
+            lambda x, p, _: self.gradients(x, p), opts)
         return self._jacobian
-
-
-class _SharedSweepGradient(ca.Callback):
-    """Jacobian of :class:`_SharedSweep`: inputs ``(theta, p, f)``, outputs ``df/dtheta``
-    (1, n_x) and ``df/dp`` (1, n_p)."""
-
-    def __init__(self, name: str, parent: _SharedSweep, opts) -> None:
-        ca.Callback.__init__(self)
-        self._parent = parent
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 3
-
-    def get_n_out(self):
-        return 2
-
-    def get_sparsity_in(self, i):
-        par = self._parent
-        return (ca.Sparsity.dense(par.n_x, 1), ca.Sparsity.dense(par.n_p, 1),
-                ca.Sparsity(1, 1))[i]
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, self._parent.n_x if i == 0 else self._parent.n_p)
-
-    def has_eval_buffer(self):
-        return True
-
-    def eval_buffer(self, arg, res):
-        if all(out is None for out in res):
-            return 0
-        grads = self._parent.gradients(*self._parent._inputs(arg))
-        for out, g in zip(res, grads, strict=True):
-            if out is not None:
-                np.frombuffer(out, dtype=float)[:] = g
-        return 0
-
-    def eval(self, arg):
-        gx, gp = self._parent.gradients(np.array(arg[0], dtype=float).reshape(-1),
-                                        np.array(arg[1], dtype=float).reshape(-1))
-        return [ca.DM(gx).T, ca.DM(gp).T]
 
 
 class PolicySearch:

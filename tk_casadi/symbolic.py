@@ -16,6 +16,9 @@ from tk_casadi.validation import check_covariance, check_finite
 
 __all__ = [
     "SYMBOLIC",
+    "BufferCallback",
+    "FunctionCallback",
+    "ValueGradientCallback",
     "as_covariance",
     "as_matrix",
     "TINY",
@@ -149,45 +152,79 @@ def flush_tiny(x, tiny: float = TINY):
     return x * (ca.fabs(x) >= tiny)
 
 
-def _read(buf) -> np.ndarray:
-    """A copy of a callback input buffer as a 1-D float array (the buffer lives only for
-    the call; CasADi passes None for an all-zero input, handled by the caller)."""
-    return np.frombuffer(buf, dtype=float).copy()
+class BufferCallback(ca.Callback):
+    """A :class:`casadi.Callback` computed in NumPy on CasADi's own memory.
 
-
-class _BufferCallback(ca.Callback):
-    """A :class:`casadi.Callback` of one dense input ``x`` (plus inputs it ignores) and one
-    dense first output that reads and writes CasADi's memory directly
-    (``eval_buffer``), with ``eval`` for DM calls.
-
-    Subclasses define ``_compute(x) -> array`` (the first output, column-major) and the
-    sparsities; other outputs are structurally zero. The buffer path saves the DM
-    conversions of every call: measured on an 8-variable IPOPT problem whose objective costs
-    nothing, 0.69 -> 0.42 ms per iteration with an exact Hessian, 1.07 -> 0.80 ms with a
-    limited-memory one (one run each, the other core busy).
+    Subclasses give ``sparsity_in`` and ``sparsity_out`` (sequences of
+    :class:`casadi.Sparsity`, attributes or properties, known before ``construct``) and
+    ``evaluate(*inputs)``, which receives every input as a 1-D array of its nonzeros and
+    returns one array per output (column-major; ``None`` for a structurally zero output).
+    ``eval_buffer`` reads and writes CasADi's buffers directly (CasADi passes None for an
+    all-zero input or an output nobody needs); ``eval`` serves DM calls. The buffer path
+    saves the DM conversions of every call: measured on an 8-variable IPOPT problem whose
+    objective costs nothing, 0.69 -> 0.42 ms per iteration with an exact Hessian, 1.07 ->
+    0.80 ms with a limited-memory one (one run each, the other core busy).
     """
+
+    sparsity_in: tuple
+    sparsity_out: tuple
+
+    def get_n_in(self):
+        return len(self.sparsity_in)
+
+    def get_n_out(self):
+        return len(self.sparsity_out)
+
+    def get_sparsity_in(self, i):
+        return self.sparsity_in[i]
+
+    def get_sparsity_out(self, i):
+        return self.sparsity_out[i]
 
     def has_eval_buffer(self):
         return True
 
     def eval_buffer(self, arg, res):
-        if res[0] is None:  # the output is not needed
+        if all(r is None for r in res):
             return 0
-        x = np.zeros(self.get_sparsity_in(0).nnz()) if arg[0] is None else _read(arg[0])
-        np.frombuffer(res[0], dtype=float)[:] = np.ravel(self._compute(x), order="F")
+        # copies: the buffers live only for the call
+        xs = [np.zeros(sp.nnz()) if a is None else np.frombuffer(a, dtype=float).copy()
+              for a, sp in zip(arg, self.sparsity_in, strict=True)]
+        for r, out in zip(res, self.evaluate(*xs), strict=True):
+            if r is not None and out is not None:
+                np.frombuffer(r, dtype=float)[:] = np.ravel(out, order="F")
         return 0
 
     def eval(self, arg):
-        x = np.array(arg[0], dtype=float).reshape(-1, order="F")
-        first = self.get_sparsity_out(0)
-        out = [ca.DM(np.reshape(self._compute(x), first.shape, order="F"))]
-        for i in range(1, self.get_n_out()):
-            sp = self.get_sparsity_out(i)
-            out.append(ca.DM(sp.size1(), sp.size2()))
-        return out
+        xs = [np.array(a.nonzeros(), dtype=float) for a in arg]
+        return [ca.DM(sp, 0.0) if out is None else ca.DM(sp, np.ravel(out, order="F"))
+                for sp, out in zip(self.sparsity_out, self.evaluate(*xs), strict=True)]
 
 
-class ValueGradientCallback(_BufferCallback):
+class FunctionCallback(BufferCallback):
+    """A :class:`BufferCallback` around a Python function: ``fn(*inputs) -> outputs``, and
+    optionally ``jacobian(name, opts) -> casadi.Function`` for its derivatives (CasADi's
+    ``get_jacobian`` hook; the returned object is kept alive here)."""
+
+    def __init__(self, name: str, sparsity_in, sparsity_out, fn, opts=None,
+                 jacobian=None) -> None:
+        ca.Callback.__init__(self)
+        self.sparsity_in, self.sparsity_out = tuple(sparsity_in), tuple(sparsity_out)
+        self._fn, self._make_jacobian = fn, jacobian
+        self.construct(name, {} if opts is None else opts)
+
+    def evaluate(self, *xs):
+        return self._fn(*xs)
+
+    def has_jacobian(self):
+        return self._make_jacobian is not None
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jacobian = self._make_jacobian(name, opts)
+        return self._jacobian
+
+
+class ValueGradientCallback(BufferCallback):
     """A scalar function of ``n_vars`` variables evaluated in NumPy, whose Jacobian is its
     exact gradient (for IPOPT objectives such as the GP and FITC likelihoods).
 
@@ -201,83 +238,34 @@ class ValueGradientCallback(_BufferCallback):
     n_vars: int
     has_hessian: bool = False
 
-    def get_n_in(self):
-        return 1
+    @property
+    def sparsity_in(self):
+        return (ca.Sparsity.dense(self.n_vars, 1),)
 
-    def get_n_out(self):
-        return 1
+    @property
+    def sparsity_out(self):
+        return (ca.Sparsity.dense(1, 1),)
 
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self.n_vars, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, 1)
-
-    def _compute(self, x):
-        return self.value(x)
+    def evaluate(self, x):
+        return (self.value(x),)
 
     def has_jacobian(self):
         return True
 
     def get_jacobian(self, name, inames, onames, opts):
-        self._jacobian = _GradientCallback(name, self, opts)  # keep a reference alive
+        # the Jacobian of (x) -> value has inputs (x, value) and output (1, n); its own
+        # Jacobian, with inputs (x, value, gradient), is the Hessian (and a structurally
+        # zero block for the nominal value)
+        n = self.n_vars
+        dense, empty = ca.Sparsity.dense, ca.Sparsity
+
+        def hessian(hname, hopts):
+            return FunctionCallback(hname, (dense(n, 1), empty(1, 1), empty(1, n)),
+                                    (dense(n, n), empty(n, 1)),
+                                    lambda x, *_: (self.hessian(x), None), hopts)
+
+        self._jacobian = FunctionCallback(
+            name, (dense(n, 1), empty(1, 1)), (dense(1, n),),
+            lambda x, _: (self.gradient(x),), opts,
+            jacobian=hessian if self.has_hessian else None)
         return self._jacobian
-
-
-class _GradientCallback(_BufferCallback):
-    """Jacobian of a :class:`ValueGradientCallback`: inputs ``(x, value)``, output
-    ``(1, n_vars)``."""
-
-    def __init__(self, name: str, parent: ValueGradientCallback, opts):
-        ca.Callback.__init__(self)
-        self._parent = parent
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 2
-
-    def get_n_out(self):
-        return 1
-
-    def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._parent.n_vars, 1) if i == 0 else ca.Sparsity(1, 1)
-
-    def get_sparsity_out(self, i):
-        return ca.Sparsity.dense(1, self._parent.n_vars)
-
-    def _compute(self, x):
-        return self._parent.gradient(x)
-
-    def has_jacobian(self):
-        return self._parent.has_hessian
-
-    def get_jacobian(self, name, inames, onames, opts):
-        self._jacobian = _HessianCallback(name, self._parent, opts)  # keep a reference alive
-        return self._jacobian
-
-
-class _HessianCallback(_BufferCallback):
-    """Jacobian of :class:`_GradientCallback`: inputs ``(x, value, gradient)``, outputs the
-    Hessian ``(n_vars, n_vars)`` and the (structurally zero) Jacobian w.r.t. ``value``."""
-
-    def __init__(self, name: str, parent: ValueGradientCallback, opts):
-        ca.Callback.__init__(self)
-        self._parent = parent
-        self.construct(name, opts)
-
-    def get_n_in(self):
-        return 3
-
-    def get_n_out(self):
-        return 2
-
-    def get_sparsity_in(self, i):
-        n = self._parent.n_vars
-        return (ca.Sparsity.dense(n, 1), ca.Sparsity(1, 1), ca.Sparsity(1, n))[i]
-
-    def get_sparsity_out(self, i):
-        n = self._parent.n_vars
-        return ca.Sparsity.dense(n, n) if i == 0 else ca.Sparsity(n, 1)
-
-    def _compute(self, x):
-        return self._parent.hessian(x)
