@@ -9,12 +9,18 @@ Every result a command or a study writes to disk goes through :func:`write_resul
   lists;
 * it is written to a temporary file in the same folder, flushed and ``fsync``-ed, then
   renamed over the target (atomic on POSIX), and the folder is ``fsync``-ed, so a crash
-  leaves either the old file or the complete new one.
+  leaves either the old file or the complete new one;
+* it gets the mode of an ordinary new file, ``0666 & ~umask`` (:func:`create_temporary`;
+  ``tempfile.mkstemp`` would make it ``0600``), so that a study folder shared by a group
+  (umask ``002``) is readable and writable by the group and a private one (``077``) stays
+  private; source artefacts are written the same way.
 
 A resumed run reads a file back with :func:`load_result`, which reuses it only if it
 parses, its configuration hash matches the current configuration, and an optional
 validation function accepts it; anything else is moved aside (renamed ``*.bad-N.json``,
-named in the message given to ``log``) and ``None`` is returned, so the run is redone.
+named in the message given to ``log``) and ``None`` is returned, so the run is redone. A
+reader that must change nothing (a study's ``report_only``) passes ``move_bad=False``: the
+file is then only named as not used and left in place.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import hashlib
 import json
 import math
 import os
-import tempfile
+import secrets
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +40,7 @@ from tk_casadi.errors import DataError
 
 __all__ = [
     "config_hash",
+    "create_temporary",
     "load_result",
     "move_aside",
     "read_json",
@@ -111,13 +118,32 @@ def config_hash(config: Mapping) -> str:
     return json_sha256(to_jsonable(config))  # to_jsonable leaves no NaN or inf
 
 
+def create_temporary(dir: str | os.PathLike, prefix: str = "",
+                     suffix: str = ".tmp") -> tuple[int, str]:
+    """A new, uniquely named file ``<dir>/<prefix><random><suffix>``, opened for writing.
+
+    Like :func:`tempfile.mkstemp` (same arguments and return value: the file descriptor
+    and the path), except for the mode: the file is created with ``0666``, which the
+    kernel reduces by the process's umask, as for any file ``open()`` creates. mkstemp's
+    ``0600`` would make every result in a shared study folder private to its writer.
+    """
+    for _ in range(100):
+        name = os.path.join(dir, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            return os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), name
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name {prefix}*{suffix} in {dir}")
+
+
 def write_json_atomic(path: str | os.PathLike, payload: Any) -> Path:
     """Write ``payload`` as strict JSON to ``path`` atomically (temporary file, fsync,
-    rename, fsync of the folder). Creates the folder. Returns the path."""
+    rename, fsync of the folder), with the mode of an ordinary new file (``0666 &
+    ~umask``). Creates the folder. Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(to_jsonable(payload), indent=2, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = create_temporary(path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
@@ -194,7 +220,7 @@ def move_aside(path: str | os.PathLike) -> Path:
 
 def load_result(path: str | os.PathLike, config: Mapping,
                 validate: Callable[[dict], None] | None = None,
-                log: Callable[[str], None] = print) -> dict | None:
+                log: Callable[[str], None] = print, move_bad: bool = True) -> dict | None:
     """The stored result at ``path`` if it is complete and made by ``config``, else None.
 
     A missing file gives None silently. A file that does not parse, lacks its
@@ -208,6 +234,8 @@ def load_result(path: str | os.PathLike, config: Mapping,
     config : the configuration the caller would run now
     validate : optional check of the record (raise to reject it)
     log : where to report a rejected file (default ``print``)
+    move_bad : False for a reader that must change nothing: a rejected file is left in
+        place (and ``log`` says so)
     """
     path = Path(path)
     if not path.exists():
@@ -225,6 +253,9 @@ def load_result(path: str | os.PathLike, config: Mapping,
         if validate is not None:
             validate(record)
     except Exception as exc:  # any reason not to trust the file: redo the run
+        if not move_bad:
+            log(f"{path}: not used ({exc}); left in place")
+            return None
         moved = move_aside(path)
         log(f"{path}: not reused ({exc}); moved aside to {moved.name}")
         return None

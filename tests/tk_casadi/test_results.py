@@ -116,3 +116,38 @@ def test_to_jsonable_rejects_what_json_cannot_hold():
     with pytest.raises(DataError):
         to_jsonable({1: "int key"})
     assert to_jsonable((np.float32(0.5), np.bool_(True), None)) == [0.5, True, None]
+
+
+def test_a_reader_that_must_not_move_files_leaves_a_bad_one_in_place(tmp_path):
+    path = write_result(tmp_path / "r.json", {"rewards": [1.0]}, {**CONFIG, "episodes": 1})
+    before = path.read_bytes()
+    said = []
+    assert load_result(path, CONFIG, log=said.append, move_bad=False) is None
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"] and path.read_bytes() == before
+    assert "another configuration" in said[0] and "left in place" in said[0]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_results_and_artefacts_get_the_mode_of_ordinary_files(tmp_path, umask):
+    """Result files and source artefacts honour the umask as ``open()`` does (0666 &
+    ~umask): a group-shared study folder (umask 002) is writable by the group, a private
+    one (077) stays private."""
+    from tk_casadi.transfer.artifact import load_source, save_source, shipped_source
+
+    source = load_source(shipped_source("cartpole_source"))
+    old = os.umask(umask)
+    try:
+        with open(tmp_path / "ordinary.txt", "w") as fh:
+            fh.write("x")
+        write_json_atomic(tmp_path / "plain.json", {"x": 1})
+        write_result(tmp_path / "result.json", {"x": 1}, CONFIG)
+        save_source(source, tmp_path / "source")
+    finally:
+        os.umask(old)
+    want = 0o666 & ~umask
+    assert (tmp_path / "ordinary.txt").stat().st_mode & 0o777 == want
+    files = [tmp_path / "plain.json", tmp_path / "result.json",
+             *sorted((tmp_path / "source").iterdir())]
+    assert len(files) == 6
+    assert {p.name: oct(p.stat().st_mode & 0o777) for p in files} == {
+        p.name: oct(want) for p in files}

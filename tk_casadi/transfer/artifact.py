@@ -32,7 +32,6 @@ import dataclasses
 import io
 import json
 import os
-import tempfile
 import types
 import typing
 import zipfile
@@ -51,7 +50,7 @@ from tk_casadi.errors import (
 )
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.results import file_sha256, json_sha256, versions
+from tk_casadi.results import create_temporary, file_sha256, json_sha256, versions
 
 __all__ = [
     "ArtifactChecksumError",
@@ -230,7 +229,7 @@ def source_from_log(log: LearningLog, seed: int | None = None) -> SourceArtifact
 # ------------------------------------------------------------------------------ write
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """An ``.npz`` np.load reads, with fixed timestamps (same arrays -> same bytes)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    fd, tmp = create_temporary(path.parent, prefix=path.name, suffix=".tmp")
     os.close(fd)
     try:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
@@ -241,18 +240,16 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
                 info = zipfile.ZipInfo(name + ".npy", date_time=_ZIP_TIME)
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getvalue())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; an artefact is shared data
-        os.replace(tmp, path)
+        os.replace(tmp, path)  # 0666 & ~umask, as result files (tk_casadi.results)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
 def _write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    fd, tmp = create_temporary(path.parent, prefix=path.name, suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
-    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
