@@ -3,6 +3,7 @@
 The study folder::
 
     study.json                    the study's configuration (refuses another study)
+    study.lock                    held by the session using the folder (its PID inside)
     study.log                     every message of every session
     source/, source.json          the learned source artefact and its settings (if learned)
     reference/<target>.json       the reference controller's rewards (if any)
@@ -21,6 +22,22 @@ A rerun reads each run's file back with :func:`tk_casadi.results.load_result`: a
 parses, was made by the run's configuration and passes :func:`validate_run` is reused;
 a corrupt, partial or mismatched one is moved aside (``*.bad-N.json``), named in the log,
 and the run is redone.
+
+One session at a time: :func:`run_study` holds an exclusive lock (``fcntl.flock``) on
+``study.lock`` for the whole session, and a second session on the folder fails with a
+message naming the first's PID, before it touches anything (its start-up clean-up would
+otherwise delete the first's temporary files, and both would compute every run). The
+lock is the kernel's, so a killed session holds none.
+
+``report_only`` changes no result: it refuses a folder without a study, takes the lock
+too (so that it reads no state a runner is changing, and cannot write its report over a
+runner's later one), cleans up nothing, and leaves a file it does not accept where it is
+(named in the log as not used). It writes only the tables, curves and report.
+
+An interrupted session (an error such as a full disk, or ``KeyboardInterrupt``) cancels
+the runs that have not started and stops the running ones (see
+:mod:`tk_casadi.study.executors`); every finished run is on disk. It says so in one line
+(runs cancelled, stopped, on disk) and the exception propagates.
 """
 
 from __future__ import annotations
@@ -29,6 +46,7 @@ import dataclasses
 import json
 import math
 import os
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +65,8 @@ __all__ = ["StudyResult", "make_executor", "run_config", "run_path", "run_study"
            "validate_run"]
 
 STUDY_FILE = "study.json"
+#: the lock file of a study folder (see :func:`_lock_folder`)
+LOCK_FILE = "study.lock"
 
 
 @dataclass
@@ -63,6 +83,7 @@ class StudyResult:
         after their file was rejected
     failed : dict, ``{key: message}`` of runs that raised
     missing : list of run keys with no result (failed, or not run with ``report_only``)
+    not_used : list of run keys whose file ``report_only`` did not accept (left in place)
     wall_seconds : float, this call's wall-clock time
     outputs : dict of the output files written
     """
@@ -76,6 +97,7 @@ class StudyResult:
     redone: list = field(default_factory=list)
     failed: dict = field(default_factory=dict)
     missing: list = field(default_factory=list)
+    not_used: list = field(default_factory=list)
     wall_seconds: float = 0.0
     outputs: dict = field(default_factory=dict)
     source_info: dict = field(default_factory=dict)
@@ -141,8 +163,42 @@ def _differences(old: dict, new: dict) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
-def _claim_folder(out: Path, config: StudyConfig, extend: bool, log) -> None:
-    """Refuse a folder of another study unless ``extend``; record this study in it."""
+def _lock_folder(out: Path):
+    """The open lock file of ``out``, locked for this session (close it to release).
+
+    ``fcntl.flock`` on ``study.lock``, not blocking: StudyFolderError naming the holder
+    (the PID, host and start time it wrote into the file) when another session has it.
+    flock locks belong to the open file, so a second session in the same process is
+    refused too; the kernel releases them when the holder exits, even if killed. The
+    file is not deleted afterwards (deleting a lock file races with the next session).
+    On a platform without ``fcntl`` the folder is not locked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        return None
+    path = out / LOCK_FILE
+    fh = os.fdopen(os.open(path, os.O_RDWR | os.O_CREAT, 0o666), "r+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = fh.read().strip() or "a process that wrote no PID"
+        fh.close()
+        raise StudyFolderError(path, f"the study folder is in use by another study "
+                                     f"session: {holder}; wait for it to end or stop it "
+                                     "(one session per folder)") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"PID {os.getpid()} on {socket.gethostname()}, since "
+             f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    fh.flush()
+    return fh
+
+
+def _claim_folder(out: Path, config: StudyConfig, extend: bool, log,
+                  report_only: bool = False) -> None:
+    """Refuse a folder of another study unless ``extend``; record this study in it
+    (unless ``report_only``, which writes nothing)."""
     want = config.to_dict()
     path = out / STUDY_FILE
     history: list = []
@@ -166,10 +222,16 @@ def _claim_folder(out: Path, config: StudyConfig, extend: bool, log) -> None:
                                          "choose another --out, or --extend (extend=True) "
                                          "to add to it (runs whose settings match are "
                                          "reused, the others are redone)")
+        if report_only:
+            log(f"report only: the folder {out} holds study {stored.get('name')!r} with "
+                "other settings; reporting the runs that match this configuration, "
+                "leaving the folder as it is")
+            return
         history = list(record.get("history", [])) + [record.get("config_hash")]
         log(f"extending the study folder {out} (it held study "
             f"{stored.get('name')!r}, hash {str(record.get('config_hash'))[:12]})")
-    elif out.exists() and any(p.name not in (".progress",) for p in out.iterdir()):
+    elif out.exists() and any(p.name not in (".progress", LOCK_FILE)
+                              for p in out.iterdir()):
         if not extend:
             raise StudyFolderError(path, f"{out} is not empty and holds no study record; "
                                          "choose another --out, or --extend (extend=True) "
@@ -295,21 +357,43 @@ def run_study(config: StudyConfig, out, executor=None, workers: int | None = Non
     Raises
     ------
     StudyFolderError
-        if ``out`` holds another study (unless ``extend``).
+        if ``out`` holds another study (unless ``extend``), if another session is using
+        it (naming its PID), or, with ``report_only``, if it holds no study.
     """
     t_start = time.perf_counter()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _claim_folder(out, config, extend, lambda s: None)
-    _clean_temporaries(out)
+    if report_only:
+        if not (out / STUDY_FILE).is_file():
+            where = "the folder does not exist" if not out.is_dir() else f"no {STUDY_FILE}"
+            raise StudyFolderError(out / STUDY_FILE, f"no study here to report on ({where})")
+    elif not extend and not (out / STUDY_FILE).exists() and out.is_dir() and any(
+            p.name not in (".progress", LOCK_FILE) for p in out.iterdir()):
+        _claim_folder(out, config, extend, lambda s: None)  # refuses it, writing nothing
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+    lock = _lock_folder(out)
+    try:
+        return _run_locked(config, out, executor, workers, scheduler, extend, report_only,
+                           stream, tty, t_start)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _run_locked(config, out, executor, workers, scheduler, extend, report_only, stream,
+                tty, t_start) -> StudyResult:
     pre = Progress(0, log_path=out / "study.log", stream=stream, tty=False)
     log = pre.message
+    _claim_folder(out, config, extend, log, report_only=report_only)
+    if not report_only:
+        _clean_temporaries(out)
     own_executor = executor is None
     if executor is None and not report_only:
         executor = make_executor(workers, scheduler, log=log)
     result = StudyResult(config=config, out=out)
     try:
-        channel = executor.progress_channel(out / ".progress") if executor else None
+        channel = (executor.progress_channel(out / ".progress")
+                   if executor and not report_only else None)
         log(f"study {config.name!r} in {out}: {len(config.targets)} target(s) x "
             f"{len(config.algorithms)} algorithm(s) x {len(config.seeds)} seed(s)"
             + (f" on {executor.describe()}" if executor else " (report only)"))
@@ -333,7 +417,8 @@ def run_study(config: StudyConfig, out, executor=None, workers: int | None = Non
                               "seed": source.seed, "manifest_sha256": source_id[
                                   "manifest_sha256"]}
         opts = _target_options(config, source)
-        jobs, files = _plan(config, out, source, source_id, opts, channel, result, log)
+        jobs, files = _plan(config, out, source, source_id, opts, channel, result, log,
+                            report_only=report_only)
         if result.reused:
             log(f"reusing {len(result.reused)} finished run(s) from {out / 'runs'}")
         if jobs and not report_only:
@@ -345,10 +430,18 @@ def run_study(config: StudyConfig, out, executor=None, workers: int | None = Non
         from tk_casadi.study.report import write_outputs
 
         result.outputs = write_outputs(result, opts)
-        log(f"study {config.name!r}: {len(result.runs)} of {_grid_size(config)} runs on disk "
-            f"({len(result.computed)} computed now, {len(result.reused)} reused, "
-            f"{len(result.redone)} redone, {len(result.failed)} failed) in "
-            f"{format_seconds(result.wall_seconds)}; report {result.outputs.get('report')}")
+        if report_only:
+            log(f"study {config.name!r} (report only): {len(result.runs)} of "
+                f"{_grid_size(config)} runs on disk are valid for this configuration"
+                + (f", {len(result.not_used)} file(s) not used (left in place)"
+                   if result.not_used else "")
+                + f"; report {result.outputs.get('report')}")
+        else:
+            log(f"study {config.name!r}: {len(result.runs)} of {_grid_size(config)} runs "
+                f"on disk ({len(result.computed)} computed now, {len(result.reused)} "
+                f"reused, {len(result.redone)} redone, {len(result.failed)} failed) in "
+                f"{format_seconds(result.wall_seconds)}; report "
+                f"{result.outputs.get('report')}")
     finally:
         if own_executor and executor is not None:
             executor.close()
@@ -359,9 +452,11 @@ def _grid_size(config: StudyConfig) -> int:
     return len(config.targets) * len(config.algorithms) * len(config.seeds)
 
 
-def _plan(config, out, source, source_id, opts, channel, result, log):
+def _plan(config, out, source, source_id, opts, channel, result, log,
+          report_only: bool = False):
     """Reuse what is valid on disk; return the jobs still to run and, by job key, the
-    result file and configuration each one is written with."""
+    result file and configuration each one is written with. With ``report_only`` a file
+    that is not valid is left in place (and listed in ``result.not_used``)."""
     jobs: list = []
     files: dict[str, tuple[Path, dict]] = {}
     for target in config.targets:
@@ -371,7 +466,7 @@ def _plan(config, out, source, source_id, opts, channel, result, log):
                           "plant_params": params, "seeds": list(config.seeds),
                           "steps": opts.episode_steps}
             path = out / "reference" / f"{target.name}.json"
-            rec = load_result(path, ref_config, log=log)
+            rec = load_result(path, ref_config, log=log, move_bad=not report_only)
             if rec is not None:
                 result.reference[target.name] = rec["rewards"]
             else:
@@ -386,14 +481,15 @@ def _plan(config, out, source, source_id, opts, channel, result, log):
                 path = run_path(out, target.name, algo, seed)
                 existed = path.exists()
                 rec = load_result(path, cfg, log=log, validate=lambda r, a=algo, s=seed:
-                                  validate_run(r, a, s, config.episodes))
+                                  validate_run(r, a, s, config.episodes),
+                                  move_bad=not report_only)
                 key = f"{target.name}/{algo}/seed{seed}"
                 if rec is not None:
                     result.runs[(target.name, algo, seed)] = _as_run(rec)
                     result.reused.append(key)
                     continue
                 if existed:
-                    result.redone.append(key)
+                    (result.not_used if report_only else result.redone).append(key)
                 files[key] = (path, cfg)
                 jobs.append(RunJob(key=key, target=target.name, algorithm=algo, seed=seed,
                                    episodes=config.episodes, plant=target.plant,
@@ -441,5 +537,29 @@ def _execute(config, executor, jobs, files, result, out, stream, tty) -> None:
 
     try:
         executor.run(jobs, on_result, on_error, on_tick)
+    except BaseException as exc:
+        _say_interrupted(config, executor, jobs, result, progress, exc)
+        raise
     finally:
         progress.close()
+
+
+def _say_interrupted(config, executor, jobs, result, progress, exc) -> None:
+    """One line: what an interrupted session cancelled and stopped, and what is on disk."""
+    runs = {j.key for j in jobs if isinstance(j, RunJob)}
+    stop = getattr(executor, "stopped", None)
+
+    def count(name: str) -> int:
+        return len(runs.intersection(getattr(stop, name, ()) or ()))
+
+    text = str(exc).strip().splitlines()
+    lost = count("lost")
+    progress.message(
+        f"study {config.name!r} interrupted by {type(exc).__name__}"
+        + (f" ({text[0]})" if text else "")
+        + f": {count('cancelled')} queued run(s) cancelled, {count('stopped')} running "
+          f"run(s) stopped (their work is lost)"
+        + (f", {lost} finished run(s) not written" if lost else "")
+        + f"; {len(result.runs)} of {_grid_size(config)} runs on disk ("
+          f"{len(result.computed)} computed in this session, {len(result.reused)} "
+          f"reused); rerun the same command to resume")
