@@ -525,17 +525,31 @@ class Learner:
         if self.on_episode is not None:
             self.on_episode(rec)
 
-    def run(self, rng: np.random.Generator, theta0: np.ndarray | None = None) -> LearningLog:
+    def run(self, rng: np.random.Generator, theta0: np.ndarray | None = None, *,
+            initial_state_rng: np.random.Generator | None = None) -> LearningLog:
         """Run the whole loop.
 
         Parameters
         ----------
-        rng : numpy Generator (initial states, random actions, policy initialisation)
+        rng : numpy Generator (random actions, policy initialisation, the searches' random
+            starts; and the initial states unless ``initial_state_rng`` is given)
         theta0 : optional initial policy parameters (e.g. the source task's policy):
             the first episode runs it instead of random actions, and the search starts there.
+        initial_state_rng : optional numpy Generator of the episodes' initial states
+            alone (one draw of the plant's initial distribution per episode). With one of
+            its own, the k-th episode starts from the k-th draw whatever else the run
+            draws, so two runs given the same one (PILCO with a random first episode, a
+            transfer row with the source policy) start every episode from the same state.
+            None: the states come from ``rng``, as before this option existed.
         """
         if not isinstance(rng, np.random.Generator):
             raise TypeError("run needs a numpy.random.Generator")
+        if initial_state_rng is None:
+            initial_state_rng = rng
+        elif not isinstance(initial_state_rng, np.random.Generator):
+            raise TypeError("run's initial_state_rng must be a numpy.random.Generator, got "
+                            f"{type(initial_state_rng).__name__}")
+        starts = initial_state_rng
         o, plant = self.options, self.plant
         records: list[EpisodeRecord] = []
         if theta0 is None:
@@ -543,7 +557,7 @@ class Learner:
             low, high = plant.action_low, plant.action_high
             for _ in range(o.initial_episodes):
                 t0 = time.perf_counter()
-                X, U, R = run_episode(plant, rng, self.steps,
+                X, U, R = run_episode(plant, starts, self.steps,
                                       lambda x: rng.uniform(low, high))
                 self._record(records, episode=len(records), kind="random",
                              reward=float(R.sum()), predicted_return=float("nan"), n_real=0,
@@ -555,7 +569,7 @@ class Learner:
             if theta.size != self.policy.n_params:
                 raise DataError(f"theta0 must have {self.policy.n_params} entries")
             t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
+            X, U, R = run_episode(plant, starts, self.steps, self.controller(theta))
             self._record(records, episode=0, kind="given-policy", reward=float(R.sum()),
                          predicted_return=float("nan"), n_real=0, n_prototypes=0,
                          fit_seconds=0.0, search_seconds=0.0,
@@ -596,7 +610,7 @@ class Learner:
             t_search = time.perf_counter() - t0
             _, means, variances = search.return_function(theta, m0, s0)
             t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
+            X, U, R = run_episode(plant, starts, self.steps, self.controller(theta))
             self._record(records, episode=len(records), kind="policy", reward=float(R.sum()),
                          predicted_return=res.expected_return,
                          n_real=n_rows - data.n_prototypes,

@@ -59,7 +59,7 @@ from tk_casadi.study.progress import Progress, format_seconds
 from tk_casadi.study.worker import ReferenceJob, RunJob, SourceJob
 from tk_casadi.transfer.artifact import load_source, save_source, shipped_source
 from tk_casadi.transfer.metrics import rpt
-from tk_casadi.transfer.runner import TransferRun, target_options
+from tk_casadi.transfer.runner import INITIAL_STATE_STREAM, TransferRun, target_options
 
 __all__ = ["StudyResult", "make_executor", "run_config", "run_path", "run_study",
            "validate_run"]
@@ -110,10 +110,17 @@ def run_path(out, target: str, algorithm: str, seed: int) -> Path:
 
 def run_config(config: StudyConfig, target: Target, algorithm: str, seed: int,
                plant_params: dict, options, source_id: dict) -> dict:
-    """Everything that determines one run's numbers (hashed into its result file)."""
+    """Everything that determines one run's numbers (hashed into its result file).
+
+    ``initial_state_seed`` names the generator of the run's initial states (common to
+    every algorithm of a seed, see :data:`~tk_casadi.transfer.runner.INITIAL_STATE_STREAM`);
+    files written before the runs had it drew their starts from the learner's generator,
+    so their hash differs and they are recomputed, not reused.
+    """
     return {"target": target.name, "plant": target.plant, "plant_params": plant_params,
             "algorithm": algorithm, "seed": int(seed), "episodes": config.episodes,
-            "options": options.identity(), "source": source_id}
+            "options": options.identity(), "source": source_id,
+            "initial_state_seed": [int(seed), INITIAL_STATE_STREAM]}
 
 
 def validate_run(record: dict, algorithm: str, seed: int, episodes: int) -> None:
@@ -464,7 +471,8 @@ def _plan(config, out, source, source_id, opts, channel, result, log,
         if config.reference is not None:
             ref_config = {"reference": config.reference, "plant": target.plant,
                           "plant_params": params, "seeds": list(config.seeds),
-                          "steps": opts.episode_steps}
+                          "steps": opts.episode_steps,
+                          "initial_state_seed": ["seed", INITIAL_STATE_STREAM]}
             path = out / "reference" / f"{target.name}.json"
             rec = load_result(path, ref_config, log=log, move_bad=not report_only)
             if rec is not None:

@@ -181,11 +181,13 @@ def _reference(job: ReferenceJob) -> dict:
 
     import models
     from models.autopilot import Autopilot, fly
+    from tk_casadi.transfer.runner import INITIAL_STATE_STREAM
 
     plant = models.load(job.plant, **job.params)
     pilot = Autopilot(plant)
-    rewards = [float(fly(plant, np.random.default_rng(s), steps=job.steps,
-                         autopilot=pilot)[2].sum()) for s in job.seeds]
+    # from the initial state of the seed's first target episode, as every row
+    rewards = [float(fly(plant, np.random.default_rng([s, INITIAL_STATE_STREAM]),
+                         steps=job.steps, autopilot=pilot)[2].sum()) for s in job.seeds]
     return {"seeds": list(job.seeds), "rewards": rewards, "worker": _worker_info()}
 
 

@@ -23,12 +23,18 @@ from tk_casadi.transfer.algorithms import get_algorithm
 from tk_casadi.transfer.artifact import SourceArtifact
 from tk_casadi.transfer.metrics import RPT, rpt
 
-__all__ = ["TransferRun", "check_compatible", "run_source", "run_transfer",
-           "source_options", "target_options"]
+__all__ = ["INITIAL_STATE_STREAM", "TransferRun", "check_compatible", "run_source",
+           "run_transfer", "source_options", "target_options"]
 
 #: a wall-clock budget no search reaches: runs stop on iteration counts only, so that a
 #: run is reproducible from its seed (a wall-time stop depends on the machine's load)
 NO_WALL_LIMIT = 1e9
+#: a target run's initial states come from ``np.random.default_rng([seed,
+#: INITIAL_STATE_STREAM])``, a generator of their own, common to every algorithm: the
+#: rows of one seed start every target episode from the same state, so a paired
+#: difference between two rows compares them on the same starts ([seed, 1] is the
+#: filters' generator, [seed, 2] the source's imitation)
+INITIAL_STATE_STREAM = 3
 
 
 def source_options(episodes: int = 6, random_episodes: int = 1, n_basis: int = 50,
@@ -165,8 +171,9 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     algorithm : a name of :data:`~tk_casadi.transfer.algorithms.ALGORITHMS`
     episodes : controlled target episodes after the first one (which runs the source
         policy, or random actions for PILCO): ``episodes + 1`` target episodes in all
-    seed : seeds the learner's generator (initial states, random actions, policy
-        initialisation) and, through ``[seed, 1]``, the Lazaric filter's draws
+    seed : seeds the learner's generator (random actions, policy initialisation, the
+        searches' starts), through ``[seed, 1]`` the Lazaric filter's draws and through
+        ``[seed, INITIAL_STATE_STREAM]`` the initial states, the same for every algorithm
     options : learner settings (default :func:`target_options` of the source)
     on_episode : progress callback
     scale : column scale of the naive filter (None: the inputs as given)
@@ -187,7 +194,8 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
                              f"the source policy {source.theta.size}")
         theta0 = source.theta
     t0 = time.perf_counter()
-    log = learner.run(learner_rng, theta0=theta0)
+    log = learner.run(learner_rng, theta0=theta0, initial_state_rng=np.random.default_rng(
+        [seed, INITIAL_STATE_STREAM]))
     wall = time.perf_counter() - t0
     params = getattr(plant, "params", None)
     config = {
@@ -198,6 +206,7 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
         "source": {"plant": source.plant_name, "plant_params": source.plant_params,
                    "seed": source.seed, "m": source.m},
         "naive_scale": None if scale is None else np.asarray(scale, float).tolist(),
+        "initial_state_seed": [seed, INITIAL_STATE_STREAM],
         "versions": versions(),
     }
     rewards = [float(r) for r in log.rewards]
