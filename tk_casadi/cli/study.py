@@ -40,7 +40,8 @@ def add_study_arguments(p: argparse.ArgumentParser, with_name: bool = True) -> N
     p.add_argument("--extend", action="store_true",
                    help="accept a folder made by another configuration of the study")
     p.add_argument("--report-only", action="store_true",
-                   help="run nothing; tables and report of the runs on disk")
+                   help="run nothing; tables and report of the runs on disk (changes "
+                        "no result; the folder must hold a study)")
 
 
 def study_from_args(args):

@@ -353,7 +353,8 @@ def run_study(config: StudyConfig, out, executor=None, workers: int | None = Non
     workers : local worker processes (default one per core)
     scheduler : a Dask scheduler address ``tcp://host:port`` or a ``distributed.Client``
     extend : accept a folder made by another study configuration
-    report_only : run nothing; tables and report of the runs on disk
+    report_only : run nothing; tables and report of the runs on disk (no result is
+        moved, renamed or written; ``out`` must hold a study)
     stream, tty : where progress goes and whether it is a terminal (defaults: stdout, its
         ``isatty()``)
 
