@@ -66,7 +66,8 @@ class Stopped:
     ----------
     reason : the exception's type and message
     cancelled : jobs that had not started (never run)
-    stopped : jobs that were running, stopped before their end (their work is lost)
+    stopped : jobs that were running (or already handed to a worker process, which had
+        not begun them), stopped before their end (their work is lost)
     kept : jobs whose result was handed to ``on_result`` (before or while stopping)
     lost : jobs that finished but whose ``on_result`` raised (e.g. the disk was full)
     failed : jobs that had raised (handed to ``on_error``)
