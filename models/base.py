@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import NonFiniteStateError, PhysicsError, PlantInputError
-from tk_casadi.plant import SaturatingReward, augment_angles
+from tk_casadi.plant import SaturatingReward, SuccessCriterion, augment_angles
 
 __all__ = [
     "Plant",
@@ -58,6 +58,8 @@ class Plant(abc.ABC):
     target : (D,) array, the target state (only the dimensions the reward uses matter)
     reward_spec : SaturatingReward
     params : the frozen dataclass of physical parameters the plant was built from
+    success_criterion : SuccessCriterion or None, when an episode has done the task (every
+        plant of the collection states one; see :mod:`tk_casadi.plant`)
     """
 
     name: str
@@ -73,6 +75,7 @@ class Plant(abc.ABC):
     target: np.ndarray
     reward_spec: SaturatingReward
     params: object
+    success_criterion: SuccessCriterion | None = None
 
     _state: np.ndarray | None = None
     _failure: str | None = None

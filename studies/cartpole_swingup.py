@@ -4,7 +4,8 @@ The paper's source task: pole 0.5 kg, 0.6 m, cart 0.5 kg, friction 0.1, dt 0.1 s
 episodes, force ±10 N, on the dm-control (MuJoCo) cart-pole. One random 4 s episode, then
 up to four controlled ones (20 s of interaction at most). A seed counts as *learned* in an
 episode when the pole tip stays within 0.1 m of the upright target for the whole last
-second of it; a seed *succeeds* when it has learned within 20 s of interaction and is still
+second of it (the cart-pole's ``success_criterion``, which the transfer measures' L uses
+too); a seed *succeeds* when it has learned within 20 s of interaction and is still
 learned in its last episode.
 
 Each seed's result is written atomically (fsync, then rename) to ``<out>/seed_<k>.json``
@@ -37,39 +38,15 @@ import models  # noqa: E402
 from tk_casadi.learner import Learner, LearnerOptions, run_episode  # noqa: E402
 from tk_casadi.results import config_hash, load_result, write_result  # noqa: E402
 from tk_casadi.search import SearchOptions  # noqa: E402
+from tk_casadi.transfer.metrics import wilson_interval  # noqa: E402, F401  (re-exported)
 
-TIP_TOLERANCE = 0.1  # m
-HOLD_STEPS = 10      # the last second at dt = 0.1 s
 INTERACTION_LIMIT = 20.0  # s
 
 
 def learned(plant, states: np.ndarray) -> bool:
-    """Tip within ``TIP_TOLERANCE`` of the target over the last ``HOLD_STEPS`` states."""
-    return bool(max(plant.distance(x) for x in states[-HOLD_STEPS:]) < TIP_TOLERANCE)
-
-
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (95 % for the default ``z``).
-
-    Parameters
-    ----------
-    successes, trials : int, ``0 <= successes <= trials``, ``trials >= 1``
-    z : float, standard-normal quantile
-
-    Returns
-    -------
-    (low, high)
-    """
-    if trials < 1 or not 0 <= successes <= trials:
-        raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got "
-                         f"{successes} of {trials}")
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)  # exact, not rounded
-    return low, high
+    """The plant's success criterion on an episode's states: for the cart-pole, the tip
+    within 0.1 m of the target over the last second (``models.plants.cartpole.SUCCESS``)."""
+    return plant.success_criterion.met(plant, states)
 
 
 def build_options(cfg: dict) -> LearnerOptions:
@@ -96,8 +73,10 @@ def run_seed(seed: int, cfg: dict) -> dict:
     plant = models.load("cartpole")
     opts = build_options(cfg)
 
+    hold = plant.success_criterion.hold_states(plant.dt)
+
     def show(rec) -> None:
-        dist = max(plant.distance(x) for x in rec.states[-HOLD_STEPS:])
+        dist = max(plant.distance(x) for x in rec.states[-hold:])
         print(f"  seed {seed} episode {rec.episode} ({rec.kind:6s}) reward {rec.reward:6.2f} "
               f"predicted {rec.predicted_return:6.2f} last-second max tip distance "
               f"{dist:6.3f} m  search {rec.search_seconds:5.1f} s "

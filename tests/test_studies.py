@@ -93,7 +93,7 @@ def test_cartpole_swingup_redoes_files_of_another_configuration_or_truncated(tmp
 @pytest.mark.parametrize(("k", "n"), [(0, 10), (7, 10), (9, 10), (10, 10), (3, 5)])
 def test_wilson_interval_solves_the_score_equation(k, n):
     """The bounds are the roots of (k/n - p)^2 = z^2 p (1 - p) / n (clipped to [0, 1])."""
-    from studies.cartpole_swingup import wilson_interval
+    from tk_casadi.transfer.metrics import wilson_interval
 
     z = 1.959964
     lo, hi = wilson_interval(k, n)
@@ -105,6 +105,27 @@ def test_wilson_interval_solves_the_score_equation(k, n):
         assert lo == 0
     if k == n:
         assert hi == 1
+
+
+def test_the_swingup_study_uses_the_plants_criterion_and_the_librarys_interval():
+    """One definition of "learned" (the cart-pole's success criterion, which L uses too)
+    and of the Wilson interval, not copies."""
+    import numpy as np
+
+    import models
+    import studies.cartpole_swingup as study
+    from tk_casadi.transfer import metrics
+
+    assert study.wilson_interval is metrics.wilson_interval
+    plant = models.load("cartpole")
+    held = np.zeros((41, 4))
+    held[:, 2] = np.pi                 # upright: the tip at distance |x| from the target
+    held[-10:, 0] = 0.099
+    assert study.learned(plant, held)
+    held[-10, 0] = 0.101               # the first state of the last second
+    assert not study.learned(plant, held)
+    held[-10, 0], held[-11, 0] = 0.099, 0.5   # before the last second: not tested
+    assert study.learned(plant, held)
 
 
 def test_wilson_interval_of_the_issue_numbers():

@@ -7,7 +7,8 @@ and keeps a fixed total of ``m`` instances; QTL supplies initial hyper-parameter
 default uses the real transitions as they are.
 
 Every episode is recorded in an :class:`EpisodeRecord`: real reward, the model's
-predicted return, data sizes, timings, the IPOPT status and the trajectory.
+predicted return, data sizes, timings, the IPOPT status, the trajectory and whether the
+episode met the plant's success criterion.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from tk_casadi.gp import (
     fit_gp,
     fit_sparse_gp,
 )
-from tk_casadi.plant import Plant
+from tk_casadi.plant import Plant, episode_success
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy, fit_to_demonstrations
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions
@@ -221,6 +222,9 @@ class EpisodeRecord:
         means and variances at ``t = 1..H`` for the policy run (None without a search)
     search_trace : list of arrays, the predicted return at every IPOPT iterate of each
         solve of the search (empty without a search)
+    success : bool or None, whether the episode met the plant's success criterion
+        (:func:`tk_casadi.plant.episode_success` on the real trajectory; False if the plant
+        failed during it; None if the plant states no criterion)
     """
 
     episode: int
@@ -246,6 +250,7 @@ class EpisodeRecord:
     predicted_means: np.ndarray | None = None
     predicted_variances: np.ndarray | None = None
     search_trace: list[np.ndarray] = field(default_factory=list)
+    success: bool | None = None
 
     @property
     def plant_failed(self) -> bool:
@@ -303,6 +308,11 @@ class LearningLog:
         """(episodes + 1,) real reward per episode."""
         return np.array([r.reward for r in self.records])
 
+    @property
+    def success(self) -> list[bool | None]:
+        """Per episode, whether it met the plant's success criterion (None: no criterion)."""
+        return [r.success for r in self.records]
+
     def inputs_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """All real transitions as model inputs and state deltas."""
         parts = [transitions(self.spec, r.states, r.actions) for r in self.records]
@@ -313,7 +323,7 @@ class LearningLog:
         keys = ("episode", "kind", "reward", "predicted_return", "search_initial_return",
                 "n_real", "n_prototypes", "fit_seconds", "search_seconds",
                 "interaction_seconds", "search_status", "search_iterations",
-                "search_evaluations", "search_cpu_seconds")
+                "search_evaluations", "search_cpu_seconds", "success")
         return [{k: getattr(r, k) for k in keys} for r in self.records]
 
 
@@ -520,6 +530,7 @@ class Learner:
                              dataclasses.replace(o.sparse_gp, gp=o.gp), init_log_hyp=init)
 
     def _record(self, records, **kw) -> None:
+        kw["success"] = episode_success(self.plant, kw["states"], self.steps)
         rec = EpisodeRecord(**kw)
         records.append(rec)
         if self.on_episode is not None:

@@ -4,7 +4,9 @@
 imports a concrete plant. The plant collection in ``models`` implements it
 (``models.base.Plant``), and anything else with the same attributes and methods works too.
 The angle augmentation and the saturating-reward specification, which the rollout needs
-as well as the plants, live here beside the protocol.
+as well as the plants, live here beside the protocol, and so does the optional statement of
+a task's success criterion (:class:`SuccessCriterion`), which the learner records per
+episode and the transfer measures read (L, the episode from which the task stays learned).
 
 Conventions
 -----------
@@ -17,14 +19,17 @@ Conventions
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from tk_casadi.errors import DataError, OptionTypeError
 from tk_casadi.validation import Fields, check_finite
 
-__all__ = ["Plant", "SaturatingReward", "augment_angles"]
+__all__ = ["Plant", "SaturatingReward", "SuccessCriterion", "augment_angles",
+           "episode_success", "success_criterion"]
 
 
 def augment_angles(x, angle_indices: tuple[int, ...]) -> np.ndarray:
@@ -80,6 +85,87 @@ class SaturatingReward:
         return self.C.T @ self.C / self.width**2
 
 
+@dataclass(frozen=True)
+class SuccessCriterion:
+    """A task's success test on one episode: the distance ``d(x)`` to the target (the
+    reward's distance, :meth:`Plant.distance`) stays below ``tolerance`` in every state of
+    the episode's last ``hold_seconds``.
+
+    The states tested are the last :meth:`hold_states` of the episode's ``T + 1`` states
+    (``round(hold_seconds / dt)``: 10 at ``dt = 0.1`` s, as the cart-pole swing-up study
+    has always counted "the whole last second").
+
+    Attributes
+    ----------
+    tolerance : float, > 0, in the unit of ``d``
+    hold_seconds : float, > 0
+    description : str, the criterion in words for reports (e.g. "the pole tip within
+        0.1 m of the upright target for the whole last second")
+    """
+
+    tolerance: float
+    hold_seconds: float = 1.0
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        f = Fields(self)
+        f.real("tolerance", "hold_seconds", above=0)
+        if not isinstance(self.description, str):
+            raise OptionTypeError(f"SuccessCriterion.description must be a string, got "
+                                  f"{self.description!r}")
+
+    def hold_states(self, dt: float) -> int:
+        """How many final states the test covers at control period ``dt`` (>= 1)."""
+        return max(1, int(round(self.hold_seconds / dt)))
+
+    def met(self, plant, states) -> bool:
+        """Whether the episode of ``states`` ((T+1, D), the first state first) meets it."""
+        X = np.asarray(states, dtype=float)
+        if X.ndim != 2 or len(X) == 0:
+            raise DataError(f"{plant.name}: success test needs (T+1, D) states, got shape "
+                            f"{X.shape}")
+        tail = X[-self.hold_states(plant.dt):]
+        return bool(max(plant.distance(x) for x in tail) < self.tolerance)
+
+    def least_reward(self, plant, steps: int) -> float:
+        """The least reward an episode of ``steps`` steps that meets the criterion earns
+        (its success level): each tested state the reward counts (all but ``x_0``, which
+        is tested only when ``steps`` is below the hold states) earns more than
+        ``exp(-tolerance^2 / (2 width^2))`` of the saturating reward and every other
+        state at least 0, so the bound is ``min(hold states, steps)`` times that."""
+        held = min(self.hold_states(plant.dt), int(steps))
+        return held * math.exp(-0.5 * self.tolerance**2 / plant.reward_spec.width**2)
+
+
+def success_criterion(plant) -> SuccessCriterion | None:
+    """The plant's optional ``success_criterion`` (None when it states none).
+
+    Raises
+    ------
+    OptionTypeError
+        If the attribute is there but not a :class:`SuccessCriterion`.
+    """
+    crit = getattr(plant, "success_criterion", None)
+    if crit is not None and not isinstance(crit, SuccessCriterion):
+        raise OptionTypeError(f"{plant.name}.success_criterion must be a SuccessCriterion "
+                              f"or None, got {type(crit).__name__}")
+    return crit
+
+
+def episode_success(plant, states, steps: int) -> bool | None:
+    """Whether an episode of ``steps`` planned steps met the plant's success criterion.
+
+    None when the plant states no criterion; False when the episode stopped early (the
+    plant failed: fewer than ``steps + 1`` states), since it did not reach its end.
+    """
+    crit = success_criterion(plant)
+    if crit is None:
+        return None
+    if len(states) < int(steps) + 1:
+        return False
+    return crit.met(plant, states)
+
+
 @runtime_checkable
 class Plant(Protocol):
     """What the learner, rollout and transfer code need from a plant.
@@ -97,6 +183,10 @@ class Plant(Protocol):
     target : (D,) array, the target state (only the dimensions the reward uses matter)
     reward_spec : SaturatingReward
     params : the plant's physical parameters (a frozen dataclass)
+
+    Optional (not part of the runtime check, read through :func:`success_criterion`):
+    ``success_criterion``, a :class:`SuccessCriterion` stating when an episode has done
+    the task; without it episodes record no success and runs report no L.
     """
 
     name: str

@@ -72,6 +72,7 @@ from tk_casadi import export as ex  # noqa: E402
 from tk_casadi.errors import DataError  # noqa: E402
 from tk_casadi.results import config_hash, read_json  # noqa: E402
 from tk_casadi.transfer import ALGORITHMS, load_source, rpt, shipped_source  # noqa: E402
+from tk_casadi.transfer.metrics import task_scale  # noqa: E402
 
 STARTS = 1 if QUICK else 10      # initial states drawn from the plant's distribution
 STEPS = 30 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
@@ -95,7 +96,8 @@ RHO = 0.01                       # action penalty
 # Before the model is used, `read_transfer_run` checks that the file is what it says: its
 # configuration and its data match their SHA-256; it was made from *this* package's
 # shipped source (the SHA-256 of the source's manifest), by a Trapper Keeper row, for a
-# pole twice the source's; the recorded R/P/T are those of its rewards; the model has as
+# pole twice the source's; the recorded R/P/T are those of its rewards on the task's reward
+# scale (40-step episodes, the cart-pole's success level); the model has as
 # many rows as the run's last episode fitted; and `read_run` checks every array's shape.
 
 # %%
@@ -123,9 +125,12 @@ def read_transfer_run(path: Path) -> tuple[ex.ExportBundle, dict]:
     if cfg["factor"] != 2.0 or cfg.get("plant_params") != want:
         raise DataError(f"{path}: the target is not the pole twice as heavy")
     run = rec["run"]
-    if tuple(rpt(run["rewards"])) != (run["R"], run["P"], run["T"]):
-        raise DataError(f"{path}: the recorded R/P/T are not those of the rewards")
     b = ex.read_run(path)
+    target = models.load(source.plant_name, **want)
+    steps = rec["run_config"]["options"]["episode_steps"] or target.episode_steps
+    if tuple(rpt(run["rewards"], **task_scale(target, steps))) != (run["R"], run["P"],
+                                                                   run["T"]):
+        raise DataError(f"{path}: the recorded R/P/T are not those of the rewards")
     last = run["episodes"][-1]
     if (b.plant.params != want or b.model.n_points != last["n_real"] + last["n_prototypes"]
             or b.theta.tolist() != run["theta"]):

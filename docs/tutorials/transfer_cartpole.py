@@ -281,7 +281,10 @@ runs = [run_transfer(target, source, a, EPISODES, SEED, options=options,
 # The paper's measures of a learning curve: **R** the summed reward over the target
 # episodes, **P** the mean of the last three, **T** the first episode reaching 95 % of P
 # ("NC" when the last three episodes do not agree within 10 %, i.e. the curve has not
-# settled).
+# settled, or when P is at most 5 % of the best possible episode; "†" when P is below the
+# task's success level), and **L**, the first target episode from which every later one
+# met the task's success criterion (the pole tip within 0.1 m of upright for the whole
+# last second; "never" if the last episode did not).
 
 # %%
 print(rpt_table(runs))

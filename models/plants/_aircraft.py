@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import PhysicsError
-from tk_casadi.plant import SaturatingReward
+from tk_casadi.plant import SaturatingReward, SuccessCriterion
 from tk_casadi.validation import Fields
 
 __all__ = [
@@ -34,6 +34,7 @@ __all__ = [
     "ANGLE_INDICES",
     "AircraftMixin",
     "STATE_NAMES",
+    "SUCCESS",
     "TARGET_POSITION",
     "GroundParams",
     "as_casadi",
@@ -56,6 +57,12 @@ ANGLE_INDICES: tuple[int, ...] = (3, 4, 5)
 
 #: Task of paper section 5.3: take off from the origin, reach and hold this position.
 TARGET_POSITION = np.array([-1.0, -1.0, 1.5])
+
+#: The task is done in an episode when the aircraft is within 0.1 m of the hover target
+#: for the whole last second (the reward width is 0.25 m; the LQR autopilot of
+#: :mod:`models.autopilot` is within 0.01 m after 3 s from the ground on both aircraft)
+SUCCESS = SuccessCriterion(
+    0.1, 1.0, "within 0.1 m of the hover target (-1, -1, 1.5) for the whole last second")
 
 
 @dataclass(frozen=True)
@@ -341,3 +348,4 @@ class AircraftMixin:
         self.initial_cov = spec["initial_cov"]
         self.target = spec["target"]
         self.reward_spec = SaturatingReward(spec["C"], float(params.reward_width))
+        self.success_criterion = SUCCESS

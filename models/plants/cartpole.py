@@ -23,6 +23,9 @@ Conventions
   ``u * max_force`` (N). Out-of-range actions are clipped by :meth:`Plant.step`.
 * Episode: ``dt = 0.1`` s, 40 steps (4 s). Initial state ``N(0, initial_std**2 I)``: at rest
   hanging down, ``initial_std = 0.1`` as PILCO's ``S0 = diag([0.1 0.1 0.1 0.1].^2)``.
+* Success (:data:`SUCCESS`): the pole tip within 0.1 m of the upright target position for
+  the whole last second of the episode (the last 10 states), the swing-up study's
+  "learned" since it began.
 * Reward (paper eq. 10): ``r = exp(-d^2 / (2 w^2))`` with ``d`` the distance of the pole tip
   to the target tip position ``(0, l)`` (pole upright above the cart at ``x = 0``). The
   paper writes ``exp(-a d^2 / 2)`` with ``a = 0.25`` and
@@ -49,7 +52,7 @@ import numpy as np
 from models.base import Plant, SymbolicPlant
 from models.registry import register
 from tk_casadi.errors import PhysicsError
-from tk_casadi.plant import SaturatingReward
+from tk_casadi.plant import SaturatingReward, SuccessCriterion
 from tk_casadi.validation import Fields
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -62,6 +65,7 @@ __all__ = [
     "CartPoleMujoco",
     "CartPoleParams",
     "CartPoleSymbolic",
+    "SUCCESS",
     "cartpole_energy",
     "cartpole_mjcf",
     "cartpole_ode",
@@ -69,6 +73,12 @@ __all__ = [
 
 STATE_NAMES = ("x", "x_dot", "theta", "theta_dot")
 ACTION_NAMES = ("force",)
+
+#: The task is done in an episode when the pole tip stays within 0.1 m of the upright
+#: target for the whole last second: 0.4 reward widths, so a held pole earns more than
+#: exp(-0.08) = 0.92 per step there.
+SUCCESS = SuccessCriterion(
+    0.1, 1.0, "the pole tip within 0.1 m of the upright target for the whole last second")
 
 
 @dataclass(frozen=True)
@@ -199,6 +209,7 @@ def _setup(plant: Plant, name: str, p: CartPoleParams) -> None:
     C = np.array([[1.0, 0.0, 0.0, 0.0, l, 0.0],
                   [0.0, 0.0, 0.0, 0.0, 0.0, -l]])
     plant.reward_spec = SaturatingReward(C, p.reward_width)
+    plant.success_criterion = SUCCESS
 
 
 @register("cartpole_symbolic", CartPoleParams,

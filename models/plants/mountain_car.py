@@ -46,6 +46,16 @@ Readings of the paper
 * Reward width: the paper's ``a = 0.25`` read as the width ``w = 0.25`` of
   ``exp(-d^2 / (2 w^2))`` (as for the cart-pole; PILCO's ``cost.width``).
 * S&B's success test ``x >= 0.5`` is :data:`GOAL_POSITION`.
+* Success of an episode (the plant's ``success_criterion``): the car within
+  :data:`SUCCESS_TOLERANCE` = 0.5 of the target for the whole last second (the last 4
+  states at ``dt = 0.25`` s). With the paper's target ``x = 1`` that is
+  ``0.5 < x < 1.5``: past S&B's flag, on the right hill and short of the next valley's
+  bottom (``x = pi/2 ~ 1.57``), i.e. the paper's "take the car up to the right side hill
+  and stay on top". Holding ``x = 1`` itself needs an engine power of at least 2.47 (see
+  above); holding the car past the flag needs ``|cos 3x| <= 0.4 P``, which every power
+  the studies use (0.5 to 3) allows near the hill top ``x = pi/6``, so every target task
+  can be learned by this test, while a car that went over the hill into the next valley,
+  or that stops short of the flag, has not done the task.
 """
 
 from __future__ import annotations
@@ -57,13 +67,18 @@ import numpy as np
 
 from models.base import SymbolicPlant
 from models.registry import register
-from tk_casadi.plant import SaturatingReward
+from tk_casadi.plant import SaturatingReward, SuccessCriterion
 from tk_casadi.validation import Fields
 
-__all__ = ["GOAL_POSITION", "MountainCar", "MountainCarParams", "mountain_car_ode"]
+__all__ = ["GOAL_POSITION", "MountainCar", "MountainCarParams", "SUCCESS_TOLERANCE",
+           "mountain_car_ode"]
 
 #: Sutton & Barto's goal: the episode succeeds once ``x >= 0.5``.
 GOAL_POSITION = 0.5
+
+#: Half-width of the band around the target position the car must stay in over the last
+#: second of an episode to have done the task (with the target at 1: past the flag at 0.5)
+SUCCESS_TOLERANCE = 0.5
 
 
 @dataclass(frozen=True)
@@ -169,6 +184,11 @@ class MountainCar(SymbolicPlant):
         self.initial_cov = np.diag([p.initial_std_position**2, p.initial_std_velocity**2])
         self.target = np.array([p.target_position, 0.0])
         self.reward_spec = SaturatingReward(np.array([[1.0, 0.0]]), p.reward_width)
+        self.success_criterion = SuccessCriterion(
+            SUCCESS_TOLERANCE, 1.0,
+            f"the car within {SUCCESS_TOLERANCE:g} of the target x = {p.target_position:g} "
+            f"(past the flag at x = {GOAL_POSITION:g} for the default target 1) for the "
+            "whole last second")
 
     def dynamics(self, x, u):
         """``dx/dt`` at state ``x`` (2,), action ``u`` (1,); see :func:`mountain_car_ode`."""

@@ -16,6 +16,7 @@ import pytest
 import models
 from models.base import PlantInputError, SymbolicPlant, augment_angles, rk4_step
 from tk_casadi.errors import PhysicsError
+from tk_casadi.plant import SuccessCriterion, episode_success, success_criterion
 
 NAMES = models.registered()
 SYMBOLIC = tuple(n for n in NAMES if isinstance(models.load(n), SymbolicPlant))
@@ -113,6 +114,39 @@ class TestEveryPlant:
         zt = augment_angles(plant.target, plant.angle_indices)
         expected = np.exp(-0.5 * (z - zt) @ plant.reward_spec.W @ (z - zt))
         assert plant.reward(x) == pytest.approx(expected, rel=1e-12, abs=1e-300)
+
+    def test_states_a_success_criterion_on_the_reward_distance(self, name):
+        """Every plant states when an episode did the task (issue 23's L): the reward's
+        distance below a tolerance in every state of the last second, and the least
+        reward such an episode earns, checked against the plant's own reward."""
+        plant = models.load(name)
+        crit = success_criterion(plant)
+        assert isinstance(crit, SuccessCriterion) and crit.description
+        h = crit.hold_states(plant.dt)
+        assert h == round(1.0 / plant.dt) and h <= plant.episode_steps
+
+        def at(d):  # a state at distance d from the target (x is the first entry)
+            x = np.array(plant.target, dtype=float)
+            x[0] += d
+            return x
+
+        tol = crit.tolerance
+        assert plant.distance(at(0.5 * tol)) == pytest.approx(0.5 * tol, rel=1e-12)
+        steps = plant.episode_steps
+        states = np.array([at(5.0)] * (steps + 1 - h) + [at(0.99 * tol)] * h)
+        assert crit.met(plant, states) and episode_success(plant, states, steps)
+        late = states.copy()
+        late[-1] = at(1.01 * tol)
+        assert not crit.met(plant, late)
+        early = states.copy()
+        early[-h - 1] = at(1.01 * tol)                 # before the last second: not tested
+        assert crit.met(plant, early)
+        assert episode_success(plant, states[:-1], steps) is False   # stopped early
+        # the success level: the rewards of the tested states at the tolerance itself
+        edge = sum(plant.reward(at(tol)) for _ in range(h))
+        assert crit.least_reward(plant, steps) == pytest.approx(edge, rel=1e-12)
+        assert sum(plant.reward(x) for x in states[1:]) > crit.least_reward(plant, steps)
+        assert crit.least_reward(plant, h - 1) == pytest.approx(edge * (h - 1) / h)
 
     def test_seeded_determinism(self, name):
         X1 = _rollout(models.load(name), seed=3, n=N_RANDOM_STEPS)

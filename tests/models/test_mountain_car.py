@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import brentq
 
 import models
-from models.plants.mountain_car import GOAL_POSITION, MountainCarParams
+from models.plants.mountain_car import GOAL_POSITION, SUCCESS_TOLERANCE, MountainCarParams
 
 RNG_SEED = 19980101
 BOTTOM = -np.pi / 6  # valley bottom of h(x) = sin(3x)
@@ -147,3 +147,38 @@ def test_holding_at_the_paper_target_needs_power_above_2_47(power, holds):
     else:
         # f is clipped to -1: the car rolls on down into the next valley.
         assert X[-1, 0] > 1.05
+
+
+def test_success_is_staying_past_the_flag_on_the_right_hill_for_the_last_second():
+    """The task's success criterion (issue 23's L): within 0.5 of the target x = 1, i.e.
+    past S&B's flag and short of the next valley, in the last 4 states (1 s)."""
+    plant = models.load("mountain_car")
+    crit = plant.success_criterion
+    assert crit.hold_states(plant.dt) == 4 and crit.tolerance == SUCCESS_TOLERANCE
+    assert GOAL_POSITION == plant.params.target_position - SUCCESS_TOLERANCE
+
+    def episode(last):
+        return np.array([[-0.5, 0.0]] * 37 + [[x, 0.0] for x in last])
+
+    assert crit.met(plant, episode([0.51, 0.6, 1.0, 1.49]))
+    assert not crit.met(plant, episode([0.6, 0.6, 0.6, 0.49]))      # rolled back
+    assert not crit.met(plant, episode([1.2, 1.4, 1.55, 1.7]))      # over, into the valley
+    assert not crit.met(plant, episode([0.3, 0.4, 0.45, 0.49]))     # short of the flag
+    # the least reward of a successful episode: 4 states at distance 0.5 of width 0.25
+    assert crit.least_reward(plant, 40) == pytest.approx(4 * np.exp(-2.0), rel=1e-12)
+
+
+@pytest.mark.parametrize("power", [0.5, 1.0, 1.5, 3.0])
+def test_every_studied_power_can_hold_the_car_past_the_flag(power):
+    """At x = 0.55 (past the flag, beside the hill top pi/6) the force that holds the car
+    is within the engine's range for every power the studies use, so every target task
+    can meet the success criterion; the plant, started there at rest, stays put."""
+    plant = models.load("mountain_car", engine_power=power)
+    p = plant.params
+    f_hold = p.gravity * np.cos(p.hill_frequency * 0.55) / (p.thrust * p.engine_power)
+    assert abs(f_hold) <= 1.0
+    X, _ = _run(plant, np.array([0.55, 0.0]), lambda x: f_hold, plant.episode_steps)
+    # an unstable equilibrium: a rounding error of 1e-16 grows at most by
+    # exp(sqrt(3 |sin 1.65|) * 10 s) ~ 3e7 over the episode, so 1e-6 bounds it
+    np.testing.assert_allclose(X[:, 0], 0.55, atol=1e-6)
+    assert plant.success_criterion.met(plant, X)

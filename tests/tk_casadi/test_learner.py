@@ -250,6 +250,45 @@ def test_the_learner_goes_on_after_an_episode_that_failed(plant):
     assert np.isfinite(log.records[-1].predicted_return)
 
 
+def test_each_record_says_whether_the_real_episode_met_the_success_criterion(small_run,
+                                                                              plant):
+    crit = plant.success_criterion
+    for rec in small_run.records:
+        assert rec.success is crit.met(plant, rec.states)
+    assert small_run.success == [r.success for r in small_run.records]
+    assert [row["success"] for row in small_run.summary()] == small_run.success
+
+
+class _WithCriterion:
+    """The real plant with another success criterion (or none)."""
+
+    def __init__(self, plant, criterion):
+        self._plant, self.success_criterion = plant, criterion
+
+    def __getattr__(self, name):
+        return getattr(self._plant, name)
+
+
+@pytest.mark.parametrize("tolerance,expected", [(1e3, True), (1e-9, False)])
+def test_success_is_recorded_from_the_plants_criterion(plant, tolerance, expected):
+    from tk_casadi.plant import SuccessCriterion
+
+    opts = LearnerOptions(episodes=0, initial_episodes=2, **SMALL)
+    log = Learner(_WithCriterion(plant, SuccessCriterion(tolerance)), opts).run(
+        np.random.default_rng(0))
+    assert log.success == [expected, expected]
+    # an episode the plant ended early is no success, whatever the tolerance
+    failing = _FailsAt(_WithCriterion(plant, SuccessCriterion(1e3)), 5, PhysicsError)
+    with pytest.warns(EpisodeWarning):
+        log = Learner(failing, opts).run(np.random.default_rng(0))
+    assert log.success == [False, False]
+    # a plant that states no criterion records none
+    log = Learner(_WithCriterion(plant, None), opts).run(np.random.default_rng(0))
+    assert log.success == [None, None]
+    with pytest.raises(TypeError, match="success_criterion must be a SuccessCriterion"):
+        Learner(_WithCriterion(plant, 0.1), opts).run(np.random.default_rng(0))
+
+
 def test_initial_input_distribution_matches_sampling(plant):
     spec = RolloutSpec.from_plant(plant)
     m, s = initial_input_distribution(spec, plant.initial_mean, plant.initial_cov)

@@ -170,6 +170,42 @@ def test_corrupt_partial_and_mismatched_files_are_moved_aside_and_redone(tmp_pat
     assert (out / "study.log").read_text().count("moved aside") == 3
 
 
+def test_result_files_from_before_the_success_flags_are_stale_and_recomputed(tmp_path,
+                                                                            local_study):
+    """A run file written before runs recorded each episode's success and their reward
+    scale is valid JSON of the right configuration, but its L cannot be known and its T
+    was measured under the old NC rule: it is moved aside saying so, and recomputed."""
+    src, first = local_study
+    out = tmp_path / "tiny"
+    (out / "runs" / "x2").mkdir(parents=True)
+    for name, data in _files(src).items():
+        (out / name).write_bytes(data)
+    (out / "study.json").write_bytes((src / "study.json").read_bytes())
+    old = run_path(out, "x2", "qtl", 0)
+    rec = json.loads(old.read_text())
+    assert rec["scale"]["max_reward"] == 10.0 and "L" in rec     # 10-step episodes
+    assert [e["success"] for e in rec["episodes"]] == [False] * 3
+    payload = {k: v for k, v in rec.items()
+               if k not in ("config", "config_hash", "versions", "L", "scale")}
+    payload["episodes"] = [{k: v for k, v in e.items() if k != "success"}
+                           for e in rec["episodes"]]
+    write_result(old, payload, rec["config"])
+    rescaled = run_path(out, "x2", "pilco", 1)                  # measured on another scale
+    rec = json.loads(rescaled.read_text())
+    write_result(rescaled, {**{k: v for k, v in rec.items()
+                               if k not in ("config", "config_hash", "versions")},
+                            "scale": {"max_reward": 40.0, "success_reward": None}},
+                 rec["config"])
+    log = io.StringIO()
+    res = run_study(small_config(), out, workers=1, stream=log)
+    assert sorted(res.redone) == ["x2/pilco/seed1", "x2/qtl/seed0"]
+    text = log.getvalue()
+    assert "stale: written before runs recorded each episode's success" in text
+    assert "was measured on the reward scale" in text
+    assert res.runs[("x2", "qtl", 0)].rewards == first.runs[("x2", "qtl", 0)].rewards
+    assert res.runs[("x2", "qtl", 0)].L_known
+
+
 def test_a_folder_of_another_study_is_refused_unless_extended(tmp_path, local_study):
     src, _ = local_study
     out = tmp_path / "tiny"

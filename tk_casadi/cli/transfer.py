@@ -122,8 +122,7 @@ def _one_run(job: dict) -> dict:
 
 
 def _cmd_transfer(args) -> int:
-    from tk_casadi.transfer.metrics import rpt
-    from tk_casadi.transfer.report import plot_curves, write_json
+    from tk_casadi.transfer.report import MEASURES_NOTE, l_value, plot_curves, t_text, write_json
     from tk_casadi.transfer.runner import TransferRun
 
     params = parse_params(args.param, args.plant)
@@ -133,9 +132,11 @@ def _cmd_transfer(args) -> int:
            "max_iter": args.max_iter, "horizon": args.horizon,
            "episode_steps": args.episode_steps}
     run = TransferRun.from_dict(run_in_processes(_one_run, [job])[0])
-    R, P, T = rpt(run.rewards)
-    print(f"{args.algorithm}: R {R:.1f}  P {P:.2f}  T {'NC' if T is None else T}  "
-          f"(rewards {', '.join(f'{r:.1f}' for r in run.rewards)})")
+    R, P, _ = run.rpt   # measured in the worker on the target task's reward scale
+    print(f"{args.algorithm}: R {R:.1f}  P {P:.2f}  T {t_text([run])}  L {l_value(run)}  "
+          f"(rewards {', '.join(f'{r:.1f}' for r in run.rewards)}; success level "
+          f"{_level(run)})")
+    print(MEASURES_NOTE)
     if args.out:
         path = save_output(lambda p: write_json(p, run.to_dict()), args.out, "result file")
         print(f"wrote {path}")
@@ -148,10 +149,24 @@ def _cmd_transfer(args) -> int:
     return 0
 
 
+def _level(run) -> str:
+    """The run's success level as printed beside its P ("none" without a criterion)."""
+    level = (run.scale or {}).get("success_reward")
+    return "none" if level is None else f"{level:.2f}"
+
+
+def _criterion(params: dict, plant: str) -> str:
+    """The target plant's success criterion in words."""
+    import models
+
+    crit = getattr(models.load(plant, **params), "success_criterion", None)
+    return "none stated" if crit is None else crit.description
+
+
 # ----------------------------------------------------------------------------- demo
 def _cmd_demo(args) -> int:
     from tk_casadi.transfer.artifact import load_source, shipped_source
-    from tk_casadi.transfer.report import plot_curves, rpt_table, write_json
+    from tk_casadi.transfer.report import MEASURES_NOTE, plot_curves, rpt_table, write_json
     from tk_casadi.transfer.runner import TransferRun
 
     check_writable(args.plot, args.out)
@@ -177,8 +192,9 @@ def _cmd_demo(args) -> int:
     runs = [TransferRun.from_dict(r) for r in results]
     print(f"\nboth runs finished in {time.perf_counter() - t0:.0f} s\n")
     print(rpt_table(runs))
-    print("\nR: summed reward over the target episodes; P: mean of the last three; T: first "
-          "episode reaching 95 % of P (NC: not converged, see docs/transfer.md).")
+    print(f"\nSuccess: {_criterion(params, source.plant_name)}; success level "
+          f"{_level(runs[0])} of at most {runs[0].scale['max_reward']:g} per episode.")
+    print(MEASURES_NOTE)
     if args.plot:
         path = save_output(lambda p: plot_curves(runs, p, title=f"cart-pole, pole {mass:g} "
                                                  f"kg -> {params['pole_mass']:g} kg"),

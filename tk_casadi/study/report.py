@@ -1,11 +1,17 @@
 """A study's outputs: tables in the paper's layout, learning curves and ``report.md``.
 
-* ``table.md``: R, P and T per algorithm (rows) and target (column groups), mean ± std
-  over the seeds (std with ddof 0), the best of each column in bold: the highest mean R
-  and P, the lowest mean T among the cells where every seed converged;
+* ``table.md``: R, P, T and L per algorithm (rows) and target (column groups), R, P and
+  T as mean ± std over the seeds (std with ddof 0), T marked ``†`` for the seeds whose P
+  is below the task's success level, L as the seeds that learned (of those whose L is
+  known) with the 95 % Wilson interval and the median L of those; the best of each
+  column in bold: the highest mean R and P, the lowest mean T among the cells where
+  every seed converged above the success level, the most seeds learned;
 * ``table.csv``: the same layout with numbers (``<target>_R_mean``, ``_R_std``, ...,
-  ``_T_nc`` the number of seeds that did not converge, ``_seeds``);
-* ``runs.csv``: one row per run (R, P, T, wall time, the rewards);
+  ``_T_nc`` the number of seeds that did not converge, ``_T_below_success``,
+  ``_learned``, ``_L_known``, ``_learned_low``, ``_learned_high``, ``_L_median``,
+  ``_seeds``);
+* ``runs.csv``: one row per run (R, P, T, whether P is below the success level, L, wall
+  time, the rewards, the per-episode success flags);
 * ``curves.png``: per target, the mean reward per episode of each algorithm (top) and its
   standard deviation over the seeds (bottom), like the paper's Figures 2-4;
 * ``report.md``: every setting, our table, the paper's, both side by side per target, the
@@ -27,30 +33,34 @@ import numpy as np
 from tk_casadi.results import versions
 from tk_casadi.study.progress import format_seconds
 from tk_casadi.transfer.algorithms import ALGORITHMS
+from tk_casadi.transfer.metrics import wilson_interval
+from tk_casadi.transfer.report import MARK, MEASURES_NOTE
 
-__all__ = ["Cell", "best_cells", "markdown_table", "paper_table", "read_table_csv",
-           "side_by_side", "summarise", "write_outputs"]
+__all__ = ["Cell", "LearnedCell", "best_cells", "markdown_table", "paper_table",
+           "read_table_csv", "side_by_side", "summarise", "write_outputs"]
 
 
 @dataclass(frozen=True)
 class Cell:
     """Mean, standard deviation (ddof 0) and count of one measure over seeds.
 
-    ``nc`` counts the seeds without a value (T not converged).
+    ``nc`` counts the seeds without a value (T not converged); ``marked`` the seeds with a
+    value whose P is below the task's success level (T only, shown as ``†``).
     """
 
     mean: float | None
     std: float | None
     n: int
     nc: int = 0
+    marked: int = 0
 
     @classmethod
-    def of(cls, values) -> Cell:
+    def of(cls, values, marked: int = 0) -> Cell:
         nums = [float(v) for v in values if v is not None]
         nc = len(values) - len(nums)
         if not nums:
             return cls(None, None, 0, nc)
-        return cls(float(np.mean(nums)), float(np.std(nums)), len(nums), nc)
+        return cls(float(np.mean(nums)), float(np.std(nums)), len(nums), nc, marked)
 
     def text(self, digits: int = 2) -> str:
         if self.mean is None:
@@ -60,12 +70,50 @@ class Cell:
                     else f"{self.mean:.{digits}f}")
         else:
             body = f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
-        return body + (f" ({self.nc} NC)" if self.nc else "")
+        notes = ([f"{self.nc} NC"] if self.nc else []) + (
+            [f"{self.marked} {MARK}"] if self.marked else [])
+        return body + (f" ({', '.join(notes)})" if notes else "")
+
+
+@dataclass(frozen=True)
+class LearnedCell:
+    """L over seeds: ``learned`` of the ``known`` seeds whose L is known have one, with the
+    95 % Wilson interval of that fraction and the median L of those that learned;
+    ``unknown`` seeds ran before episodes recorded success."""
+
+    learned: int
+    known: int
+    unknown: int = 0
+    median: float | None = None
+
+    @classmethod
+    def of(cls, runs) -> LearnedCell:
+        ls = [r.L for r in runs if r.L_known]
+        done = [v for v in ls if v is not None]
+        return cls(len(done), len(ls), len(runs) - len(ls),
+                   float(np.median(done)) if done else None)
+
+    @property
+    def interval(self) -> tuple[float, float] | None:
+        return wilson_interval(self.learned, self.known) if self.known else None
+
+    @property
+    def fraction(self) -> float | None:
+        return self.learned / self.known if self.known else None
+
+    def text(self) -> str:
+        if not self.known:
+            return f"? ({self.unknown} unknown)" if self.unknown else "-"
+        lo, hi = self.interval
+        body = f"{self.learned}/{self.known} ({lo:.2f}-{hi:.2f})"
+        if self.median is not None:
+            body += f", median {self.median:g}"
+        return body + (f" ({self.unknown} ?)" if self.unknown else "")
 
 
 def summarise(result) -> dict:
-    """``{(target, algorithm): {"R": Cell, "P": Cell, "T": Cell, "seeds": n}}`` of the
-    runs on disk."""
+    """``{(target, algorithm): {"R": Cell, "P": Cell, "T": Cell, "L": LearnedCell,
+    "seeds": n}}`` of the runs on disk."""
     out = {}
     for t in result.config.targets:
         for a in result.config.algorithms:
@@ -73,9 +121,11 @@ def summarise(result) -> dict:
                     if (t.name, a, s) in result.runs]
             if not runs:
                 continue
+            marked = sum(r.rpt.T is not None and r.rpt.below_success is True for r in runs)
             out[(t.name, a)] = {"R": Cell.of([r.rpt.R for r in runs]),
                                 "P": Cell.of([r.rpt.P for r in runs]),
-                                "T": Cell.of([r.rpt.T for r in runs]), "seeds": len(runs)}
+                                "T": Cell.of([r.rpt.T for r in runs], marked),
+                                "L": LearnedCell.of(runs), "seeds": len(runs)}
     return out
 
 
@@ -86,11 +136,16 @@ def best_cells(stats: dict, targets, algorithms) -> set:
         for m, pick in (("R", max), ("P", max), ("T", min)):
             cand = {a: stats[(t, a)][m] for a in algorithms if (t, a) in stats}
             cand = {a: c for a, c in cand.items() if c.mean is not None
-                    and (m != "T" or c.nc == 0)}
+                    and (m != "T" or (c.nc == 0 and c.marked == 0))}
             if not cand:
                 continue
             v = pick(c.mean for c in cand.values())
             best |= {(t, a, m) for a, c in cand.items() if c.mean == v}
+        cand = {a: stats[(t, a)]["L"] for a in algorithms if (t, a) in stats}
+        cand = {a: c for a, c in cand.items() if c.known and c.learned}
+        if cand:
+            v = max(c.fraction for c in cand.values())
+            best |= {(t, a, "L") for a, c in cand.items() if c.fraction == v}
     return best
 
 
@@ -108,20 +163,20 @@ def markdown_table(result, stats: dict | None = None) -> str:
     stats = summarise(result) if stats is None else stats
     best = best_cells(stats, [t.name for t in cfg.targets], cfg.algorithms)
     head = "| Algorithm | " + " | ".join(f"{t.label} {m}" for t in cfg.targets
-                                         for m in "RPT") + " |"
-    lines = [head, "| --- |" + " --- |" * (3 * len(cfg.targets))]
+                                         for m in "RPTL") + " |"
+    lines = [head, "| --- |" + " --- |" * (4 * len(cfg.targets))]
     if cfg.reference and result.reference:
         cells = []
         for t in cfg.targets:
             ref = result.reference.get(t.name)
-            cells += ["-", Cell.of(ref).text() if ref else "-", "-"]
+            cells += ["-", Cell.of(ref).text() if ref else "-", "-", "-"]
         lines.append(f"| {_reference_label(cfg)} | " + " | ".join(cells) + " |")
     for a in cfg.algorithms:
         cells = []
         for t in cfg.targets:
             s = stats.get((t.name, a))
-            for m, digits in (("R", 2), ("P", 2), ("T", 1)):
-                text = "-" if s is None else s[m].text(digits)
+            for m, digits in (("R", 2), ("P", 2), ("T", 1), ("L", 0)):
+                text = "-" if s is None else (s[m].text() if m == "L" else s[m].text(digits))
                 cells.append(f"**{text}**" if (t.name, a, m) in best else text)
         lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -148,21 +203,22 @@ def side_by_side(result, stats: dict, target) -> str:
     """Ours beside the paper's for one target."""
     cfg = result.config
     paper = cfg.paper.get(target.name, {})
-    lines = ["| Algorithm | seeds | R | paper R | P | paper P | T | paper T |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| Algorithm | seeds | R | paper R | P | paper P | T | paper T | L |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     if cfg.reference:
         ref = result.reference.get(target.name)
         pr = paper.get("reference", ("-", "-", "-"))
         lines.append(f"| {_reference_label(cfg)} | {len(ref) if ref else 0} | - | {pr[0]} | "
-                     f"{Cell.of(ref).text() if ref else '-'} | {pr[1]} | - | {pr[2]} |")
+                     f"{Cell.of(ref).text() if ref else '-'} | {pr[1]} | - | {pr[2]} | - |")
     for a in cfg.algorithms:
         s = stats.get((target.name, a))
         pr = paper.get(a, ("-", "-", "-"))
         if s is None:
-            lines.append(f"| {_label(a)} | 0 | - | {pr[0]} | - | {pr[1]} | - | {pr[2]} |")
+            lines.append(f"| {_label(a)} | 0 | - | {pr[0]} | - | {pr[1]} | - | {pr[2]} | - |")
             continue
         lines.append(f"| {_label(a)} | {s['seeds']} | {s['R'].text()} | {pr[0]} | "
-                     f"{s['P'].text()} | {pr[1]} | {s['T'].text(1)} | {pr[2]} |")
+                     f"{s['P'].text()} | {pr[1]} | {s['T'].text(1)} | {pr[2]} | "
+                     f"{s['L'].text()} |")
     return "\n".join(lines)
 
 
@@ -177,7 +233,9 @@ def table_csv(result, stats: dict) -> str:
     head = ["algorithm", "label"]
     for t in cfg.targets:
         head += [f"{t.name}_{m}_{k}" for m in "RPT" for k in ("mean", "std")]
-        head += [f"{t.name}_T_nc", f"{t.name}_seeds"]
+        head += [f"{t.name}_T_nc", f"{t.name}_T_below_success", f"{t.name}_learned",
+                 f"{t.name}_L_known", f"{t.name}_learned_low", f"{t.name}_learned_high",
+                 f"{t.name}_L_median", f"{t.name}_seeds"]
     rows = [head]
     for a in cfg.algorithms:
         row = [a, _label(a)]
@@ -187,19 +245,31 @@ def table_csv(result, stats: dict) -> str:
                 c = None if s is None else s[m]
                 row += ["" if c is None or c.mean is None else repr(c.mean),
                         "" if c is None or c.std is None else repr(c.std)]
-            row += [0 if s is None else s["T"].nc, 0 if s is None else s["seeds"]]
+            lc = None if s is None else s["L"]
+            iv = None if lc is None else lc.interval
+            row += [0 if s is None else s["T"].nc, 0 if s is None else s["T"].marked,
+                    0 if lc is None else lc.learned, 0 if lc is None else lc.known,
+                    "" if iv is None else repr(iv[0]), "" if iv is None else repr(iv[1]),
+                    "" if lc is None or lc.median is None else repr(lc.median),
+                    0 if s is None else s["seeds"]]
         rows.append(row)
     return _csv_text(rows)
 
 
 def runs_csv(result) -> str:
-    rows = [["target", "algorithm", "seed", "R", "P", "T", "wall_seconds", "rewards"]]
+    rows = [["target", "algorithm", "seed", "R", "P", "T", "P_below_success", "L",
+             "wall_seconds", "rewards", "success"]]
     for (t, a, s), run in sorted(result.runs.items(), key=lambda kv: (
             [x.name for x in result.config.targets].index(kv[0][0]),
             list(result.config.algorithms).index(kv[0][1]), kv[0][2])):
         R, P, T = run.rpt
+        below = run.rpt.below_success
         rows.append([t, a, s, repr(R), repr(P), "" if T is None else T,
-                     f"{run.wall_seconds:.3f}", " ".join(repr(r) for r in run.rewards)])
+                     "" if below is None else int(below),
+                     "?" if not run.L_known else ("" if run.L is None else run.L),
+                     f"{run.wall_seconds:.3f}", " ".join(repr(r) for r in run.rewards),
+                     "?" if run.success is None else " ".join(
+                         "?" if f is None else str(int(f)) for f in run.success)])
     return _csv_text(rows)
 
 
@@ -284,14 +354,34 @@ def _settings(result, opts) -> list[str]:
                  f"{opts.gp.max_iter} iterations")
     if cfg.reference:
         lines.append(f"- reference row: {_reference_label(cfg)}, one episode per seed")
-    lines.append("- R = summed reward of the target episodes, P = mean of the last three, "
-                 "T = first episode reaching 95 % of P; NC when the last three are not "
-                 "within ±10 % of P or P <= 0 (tk_casadi.transfer.metrics); mean ± std over "
-                 "seeds with ddof 0, T over the converged seeds with the NC count")
+    lines.append("- " + MEASURES_NOTE + " Mean ± std over seeds with ddof 0, T over the "
+                 "converged seeds with the NC and " + MARK + " counts, L as the seeds that "
+                 "learned of those whose L is known, the Wilson interval and their median L "
+                 "(tk_casadi.transfer.metrics)")
+    lines += _success_lines(result)
     lines.append("- best in bold: highest mean R and P, lowest mean T among the cells where "
-                 "every seed converged")
+                 "every seed converged above the success level, highest fraction of seeds "
+                 "learned")
     for note in cfg.notes:
         lines.append(f"- {note}")
+    return lines
+
+
+def _success_lines(result) -> list[str]:
+    """Each target's success criterion and levels, from its runs' records."""
+    lines = []
+    for t in result.config.targets:
+        runs = [r for (tn, _, _), r in result.runs.items() if tn == t.name]
+        scales = {(r.scale or {}).get("max_reward"): (r.scale or {}).get("success_reward")
+                  for r in runs if r.scale}
+        crit = next((r.config.get("success_criterion") for r in runs
+                     if r.config.get("success_criterion")), None)
+        if not scales:
+            continue
+        levels = "; ".join(f"maximum episode reward {m:g}, success level "
+                           + ("none" if v is None else f"{v:.2f}") for m, v in scales.items())
+        lines.append(f"- {t.label}: success when {crit or 'the plant states no criterion'}; "
+                     f"{levels}")
     return lines
 
 

@@ -40,7 +40,7 @@ from tk_casadi.study.executors import DaskExecutor, LocalExecutor
 from tk_casadi.study.progress import Progress, format_seconds
 from tk_casadi.study.worker import ReferenceJob, RunJob, SourceJob
 from tk_casadi.transfer.artifact import load_source, save_source, shipped_source
-from tk_casadi.transfer.metrics import rpt
+from tk_casadi.transfer.metrics import learned_episode, rpt, task_scale
 from tk_casadi.transfer.runner import TransferRun, target_options
 
 __all__ = ["StudyResult", "make_executor", "run_config", "run_path", "run_study",
@@ -94,10 +94,17 @@ def run_config(config: StudyConfig, target: Target, algorithm: str, seed: int,
             "options": options.identity(), "source": source_id}
 
 
-def validate_run(record: dict, algorithm: str, seed: int, episodes: int) -> None:
+def validate_run(record: dict, algorithm: str, seed: int, episodes: int,
+                 scale: dict | None = None) -> None:
     """Raise DataError unless ``record`` is a complete run of ``algorithm`` and ``seed``:
-    ``episodes + 1`` finite rewards, per-episode rows, finite policy parameters, and R, P,
-    T equal to those recomputed from the rewards."""
+    ``episodes + 1`` finite rewards, per-episode rows each with its ``success`` flag,
+    finite policy parameters, and R, P, T and L equal to those recomputed from the rewards
+    on the task's reward ``scale`` (:func:`~tk_casadi.transfer.metrics.task_scale` of the
+    target plant; None: the scale the record states) and from the flags.
+
+    A file written before runs recorded each episode's success and their reward scale is
+    rejected as stale, saying so: its L cannot be known and its T was measured under the
+    old NC rule, so the run is recomputed (seeded, it gives the same rewards)."""
     if record.get("algorithm") != algorithm or record.get("seed") != seed:
         raise DataError(f"holds {record.get('algorithm')!r} seed {record.get('seed')!r}")
     rewards = record.get("rewards")
@@ -113,7 +120,23 @@ def validate_run(record: dict, algorithm: str, seed: int, episodes: int) -> None
     if not isinstance(theta, list) or not theta or not all(
             isinstance(v, (int, float)) and math.isfinite(v) for v in theta):
         raise DataError("lacks finite policy parameters")
-    R, P, T = rpt(rewards)
+    if not all(isinstance(e, dict) and "success" in e for e in eps) or "scale" not in record:
+        raise DataError("stale: written before runs recorded each episode's success "
+                        "criterion and their reward scale (its L is unknown, its T was "
+                        "measured under the old NC rule)")
+    flags = [e["success"] for e in eps]
+    if not all(f is None or isinstance(f, bool) for f in flags):
+        raise DataError("has per-episode success flags that are not true, false or null")
+    stated = record.get("scale")
+    if scale is not None and to_jsonable(stated) != to_jsonable(scale):
+        raise DataError(f"was measured on the reward scale {stated}, the task's is {scale}")
+    if not isinstance(stated, dict) or set(stated) != {"max_reward", "success_reward"}:
+        raise DataError(f"has no valid reward scale ({stated!r})")
+    R, P, T = rpt(rewards, **stated)
+    L = None if any(f is None for f in flags) else learned_episode(flags)
+    if record.get("L") != L:
+        raise DataError(f"its L ({record.get('L')!r}) differs from that of its success "
+                        f"flags ({L!r})")
     if not (math.isclose(record.get("R", math.nan), R, rel_tol=1e-9, abs_tol=1e-12)
             and math.isclose(record.get("P", math.nan), P, rel_tol=1e-9, abs_tol=1e-12)
             and record.get("T") == T):
@@ -260,6 +283,15 @@ def _target_plant_params(config: StudyConfig, target: Target, source) -> dict:
     return dataclasses.asdict(plant.params)
 
 
+def _target_scale(target: Target, params: dict, opts) -> dict:
+    """The reward scale of a target's runs (:func:`task_scale`): what R, P, T of its
+    result files must have been measured on."""
+    import models
+
+    plant = models.load(target.plant, **params)
+    return task_scale(plant, opts.episode_steps or plant.episode_steps)
+
+
 def _target_options(config: StudyConfig, source):
     b = config.budgets
     opts = target_options(source, config.episodes, max_iter=b.max_iter)
@@ -366,6 +398,7 @@ def _plan(config, out, source, source_id, opts, channel, result, log):
     files: dict[str, tuple[Path, dict]] = {}
     for target in config.targets:
         params = _target_plant_params(config, target, source)
+        scale = _target_scale(target, params, opts)
         if config.reference is not None:
             ref_config = {"reference": config.reference, "plant": target.plant,
                           "plant_params": params, "seeds": list(config.seeds),
@@ -385,8 +418,8 @@ def _plan(config, out, source, source_id, opts, channel, result, log):
                 cfg = run_config(config, target, algo, seed, params, opts, source_id)
                 path = run_path(out, target.name, algo, seed)
                 existed = path.exists()
-                rec = load_result(path, cfg, log=log, validate=lambda r, a=algo, s=seed:
-                                  validate_run(r, a, s, config.episodes))
+                rec = load_result(path, cfg, log=log, validate=lambda r, a=algo, s=seed,
+                                  sc=scale: validate_run(r, a, s, config.episodes, sc))
                 key = f"{target.name}/{algo}/seed{seed}"
                 if rec is not None:
                     result.runs[(target.name, algo, seed)] = _as_run(rec)
@@ -424,9 +457,11 @@ def _execute(config, executor, jobs, files, result, out, stream, tty) -> None:
         result.runs[(job.target, job.algorithm, job.seed)] = run
         result.computed.append(job.key)
         R, P, T = run.rpt
+        L = "?" if not run.L_known else ("never" if run.L is None else run.L)
         progress.run_done(job.key, run.wall_seconds,
-                          f"R {R:.1f} P {P:.2f} T {'NC' if T is None else T} "
-                          f"({format_seconds(run.wall_seconds)})")
+                          f"R {R:.1f} P {P:.2f} T {'NC' if T is None else T}"
+                          f"{' (P below success)' if T and run.rpt.below_success else ''} "
+                          f"L {L} ({format_seconds(run.wall_seconds)})")
 
     def on_error(job, exc) -> None:
         result.failed[job.key] = f"{type(exc).__name__}: {exc}"

@@ -8,9 +8,25 @@ import numpy as np
 
 from tk_casadi.results import write_json_atomic
 from tk_casadi.transfer.algorithms import ALGORITHMS
+from tk_casadi.transfer.metrics import wilson_interval
 from tk_casadi.transfer.runner import TransferRun
 
-__all__ = ["mean_std", "plot_curves", "rpt_table", "write_json"]
+__all__ = ["MARK", "MEASURES_NOTE", "l_value", "learned_text", "mean_std", "plot_curves",
+           "rpt_table", "t_text", "write_json"]
+
+#: mark of a converged T whose P is below the task's success level
+MARK = "†"
+
+#: what the tables' columns mean, printed under them
+MEASURES_NOTE = (
+    "R: summed reward over the target episodes; P: mean of the last three; T: first "
+    "episode reaching 95 % of P (NC: not converged: the last three not within 10 % of P, "
+    "or P at or below 5 % of the maximum episode reward); " + MARK + ": T of a curve whose "
+    "P is below the task's success level (the least reward of an episode that meets the "
+    "success criterion), so at least one of its last three episodes failed the task; L: "
+    "the first target episode from which every later one met the success criterion "
+    "(never: the last one did not; ?: not recorded); learned: seeds with an L, of those "
+    "with a known L, and the 95 % Wilson interval of that fraction.")
 
 
 def write_json(path, payload) -> None:
@@ -32,8 +48,42 @@ def mean_std(values: Sequence[float | None]) -> str:
     return text + (f" ({nc} NC)" if nc else "")
 
 
+def t_text(runs: Sequence[TransferRun]) -> str:
+    """T of the runs as :func:`mean_std` gives it, with the count of converged seeds whose
+    P is below the task's success level (``MARK``; a single run: ``"3 †"``)."""
+    text = mean_std([r.rpt.T for r in runs])
+    marked = sum(r.rpt.T is not None and r.rpt.below_success is True for r in runs)
+    if not marked:
+        return text
+    if len(runs) == 1:
+        return f"{text} {MARK}"
+    if text.endswith(" NC)"):
+        return text[:-1] + f", {marked} {MARK})"
+    return text + f" ({marked} {MARK})"
+
+
+def l_value(run: TransferRun) -> str:
+    """One run's L: the episode, ``"never"`` or ``"?"`` (not recorded)."""
+    if not run.L_known:
+        return "?"
+    return "never" if run.L is None else str(run.L)
+
+
+def learned_text(runs: Sequence[TransferRun]) -> str:
+    """``"k of n (low-high)"``: seeds that learned, of those with a known L, with the 95 %
+    Wilson interval; ``"?"`` when no run recorded it, ``(u ?)`` for the unknown ones."""
+    known = [r for r in runs if r.L_known]
+    if not known:
+        return "?"
+    k, n = sum(r.L is not None for r in known), len(known)
+    lo, hi = wilson_interval(k, n)
+    unknown = len(runs) - n
+    return f"{k} of {n} ({lo:.2f}-{hi:.2f})" + (f" ({unknown} ?)" if unknown else "")
+
+
 def rpt_table(runs: Sequence[TransferRun], paper: dict | None = None) -> str:
-    """A Markdown table of R, P and T per algorithm (mean ± std over its seeds).
+    """A Markdown table of R, P, T (mean ± std over its seeds), L and the seeds that
+    learned per algorithm (:data:`MEASURES_NOTE` says what each column means).
 
     Parameters
     ----------
@@ -44,8 +94,8 @@ def rpt_table(runs: Sequence[TransferRun], paper: dict | None = None) -> str:
     for r in runs:
         by_algo.setdefault(r.algorithm, []).append(r)
     order = [a for a in ALGORITHMS if a in by_algo] + [a for a in by_algo if a not in ALGORITHMS]
-    head = "| algorithm | seeds | R | P | T |"
-    sep = "| --- | --- | --- | --- | --- |"
+    head = "| algorithm | seeds | R | P | T | L | learned |"
+    sep = "| --- | --- | --- | --- | --- | --- | --- |"
     if paper is not None:
         head += " paper R | paper P | paper T |"
         sep += " --- | --- | --- |"
@@ -54,7 +104,8 @@ def rpt_table(runs: Sequence[TransferRun], paper: dict | None = None) -> str:
         rs = sorted(by_algo[name], key=lambda r: r.seed)
         label = ALGORITHMS[name].label if name in ALGORITHMS else name
         row = (f"| {label} | {len(rs)} | {mean_std([r.rpt.R for r in rs])} | "
-               f"{mean_std([r.rpt.P for r in rs])} | {mean_std([r.rpt.T for r in rs])} |")
+               f"{mean_std([r.rpt.P for r in rs])} | {t_text(rs)} | "
+               f"{', '.join(l_value(r) for r in rs)} | {learned_text(rs)} |")
         if paper is not None:
             pr = paper.get(name)
             row += (" - | - | - |" if pr is None else
@@ -80,8 +131,8 @@ def plot_curves(runs: Sequence[TransferRun], path, title: str = "") -> None:
         x = np.arange(1, n + 1)
         label = ALGORITHMS[name].label if name in ALGORITHMS else name
         if len(rs) == 1:
-            R, P, T = rs[0].rpt
-            label += f" (R {R:.0f}, P {P:.1f}, T {'NC' if T is None else T})"
+            R, P, _ = rs[0].rpt
+            label += f" (R {R:.0f}, P {P:.1f}, T {t_text(rs)}, L {l_value(rs[0])})"
         ax.plot(x, Y.mean(0), "o-", label=label)
         if len(rs) > 1:
             ax.fill_between(x, Y.mean(0) - Y.std(0), Y.mean(0) + Y.std(0), alpha=0.2)

@@ -16,12 +16,13 @@ import numpy as np
 from tk_casadi.errors import DataError
 from tk_casadi.gp import GPFitOptions
 from tk_casadi.learner import EpisodeRecord, Learner, LearnerOptions, LearningLog
+from tk_casadi.plant import success_criterion
 from tk_casadi.results import versions
 from tk_casadi.rollout import RolloutSpec
 from tk_casadi.search import SearchOptions
 from tk_casadi.transfer.algorithms import get_algorithm
 from tk_casadi.transfer.artifact import SourceArtifact
-from tk_casadi.transfer.metrics import RPT, rpt
+from tk_casadi.transfer.metrics import RPT, learned_episode, rpt, task_scale
 
 __all__ = ["TransferRun", "check_compatible", "run_source", "run_transfer",
            "source_options", "target_options"]
@@ -114,15 +115,22 @@ class TransferRun:
     ----------
     algorithm : str, seed : int
     rewards : list of float, reward of every target episode (first target episode first)
-    rpt : RPT of ``rewards``
+    rpt : RPT of ``rewards`` on the target task's reward scale (``scale``)
     episodes : per-episode summaries (kind, reward, predicted return, n_real, n_prototypes,
-        timings, IPOPT status)
+        timings, IPOPT status, ``success``: whether the episode met the target plant's
+        success criterion)
     config : the settings of the run (plant, parameters, learner options, source, versions)
     wall_seconds : float
     theta : final policy parameters
     prototypes : per episode of a Trapper Keeper row, prototypes made and seconds taken
     log : the run's LearningLog (final GP model, policy, trajectories) when the run was
         made in this process; not part of :meth:`to_dict` (None after :meth:`from_dict`)
+    scale : ``{"max_reward", "success_reward"}`` the run's R, P, T were measured on
+        (:func:`~tk_casadi.transfer.metrics.task_scale`); None in a run written before
+        the scale was recorded
+    success : per target episode, whether it met the success criterion (None entries:
+        the plant states none); None as a whole when the run was written before episodes
+        recorded it, so that :attr:`L` is unknown (:attr:`L_known`)
     """
 
     algorithm: str
@@ -135,21 +143,49 @@ class TransferRun:
     theta: list[float] = field(default_factory=list)
     prototypes: list[dict] = field(default_factory=list)
     log: LearningLog | None = field(default=None, repr=False, compare=False)
+    scale: dict | None = None
+    success: list[bool | None] | None = None
+
+    @property
+    def L_known(self) -> bool:
+        """Whether L can be told: every episode recorded its success."""
+        return self.success is not None and all(s is not None for s in self.success)
+
+    @property
+    def L(self) -> int | None:
+        """The first target episode from which every later one met the task's success
+        criterion (None: never learned, or not known: see :attr:`L_known`)."""
+        return learned_episode(self.success) if self.L_known else None
 
     def to_dict(self) -> dict:
         R, P, T = self.rpt
         return {"algorithm": self.algorithm, "seed": self.seed, "rewards": self.rewards,
-                "R": R, "P": P, "T": T, "episodes": self.episodes, "config": self.config,
+                "R": R, "P": P, "T": T, "L": self.L, "scale": self.scale,
+                "episodes": self.episodes, "config": self.config,
                 "wall_seconds": self.wall_seconds, "theta": self.theta,
                 "prototypes": self.prototypes}
 
     @classmethod
     def from_dict(cls, d: dict) -> TransferRun:
+        """A run from :meth:`to_dict`'s record. A record written before runs recorded
+        their reward scale and per-episode success reads with ``scale`` and ``success``
+        None: its R, P and T are those stored (measured under the old NC rule) and its L
+        is unknown."""
+        episodes = d["episodes"]
+        success = None
+        if isinstance(episodes, list) and episodes and all(
+                isinstance(e, dict) and "success" in e for e in episodes):
+            success = [None if e["success"] is None else bool(e["success"]) for e in episodes]
+        scale = d.get("scale")
+        level = scale.get("success_reward") if isinstance(scale, dict) else None
         return cls(algorithm=d["algorithm"], seed=int(d["seed"]),
                    rewards=[float(r) for r in d["rewards"]],
-                   rpt=RPT(float(d["R"]), float(d["P"]), d["T"]), episodes=d["episodes"],
+                   rpt=RPT(float(d["R"]), float(d["P"]), d["T"],
+                           None if level is None else float(level)),
+                   episodes=episodes,
                    config=d["config"], wall_seconds=float(d["wall_seconds"]),
-                   theta=list(d.get("theta", [])), prototypes=list(d.get("prototypes", [])))
+                   theta=list(d.get("theta", [])), prototypes=list(d.get("prototypes", [])),
+                   scale=scale if isinstance(scale, dict) else None, success=success)
 
 
 def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, seed: int,
@@ -198,10 +234,14 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
         "source": {"plant": source.plant_name, "plant_params": source.plant_params,
                    "seed": source.seed, "m": source.m},
         "naive_scale": None if scale is None else np.asarray(scale, float).tolist(),
+        "success_criterion": getattr(success_criterion(plant), "description", None),
         "versions": versions(),
     }
     rewards = [float(r) for r in log.rewards]
-    return TransferRun(algorithm=algorithm, seed=seed, rewards=rewards, rpt=rpt(rewards),
+    reward_scale = task_scale(plant, learner.steps)
+    return TransferRun(algorithm=algorithm, seed=seed, rewards=rewards,
+                       rpt=rpt(rewards, **reward_scale),
                        episodes=log.summary(), config=config, wall_seconds=wall,
                        theta=[float(v) for v in log.theta],
-                       prototypes=list(getattr(hook, "history", [])), log=log)
+                       prototypes=list(getattr(hook, "history", [])), log=log,
+                       scale=reward_scale, success=log.success)

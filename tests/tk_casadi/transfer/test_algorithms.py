@@ -127,3 +127,38 @@ def test_the_target_must_fit_the_source(tiny_source):
     opts = target_options(tiny_source, 4, max_iter=7)
     assert opts.episodes == 4 and opts.search.max_iter == 7 and opts.n_basis == 4
     assert dataclasses.replace(opts, episodes=1).gp == tiny_source.options().gp
+
+
+def test_a_run_carries_its_reward_scale_success_flags_and_l(target, tiny_source):
+    """R, P, T on the target's scale (8-step episodes: at most 8; the cart-pole's success
+    level); L and the flags from the real episodes; both survive the record."""
+    from tk_casadi.transfer.metrics import rpt
+
+    run = run_transfer(target, tiny_source, "tk_simple", episodes=2, seed=3)
+    steps = 8
+    crit = target.success_criterion
+    assert run.scale == {"max_reward": 8.0,
+                         "success_reward": crit.least_reward(target, steps)}
+    assert run.rpt == rpt(run.rewards, **run.scale)
+    assert run.success == [crit.met(target, r.states) for r in run.log.records]
+    assert run.L_known and run.L is None and run.success == [False] * 3  # 8 steps: no
+    assert run.config["success_criterion"] == crit.description
+    back = TransferRun.from_dict(run.to_dict())
+    assert (back.rpt, back.scale, back.success, back.L) == (run.rpt, run.scale,
+                                                            run.success, run.L)
+    # L from the flags: every episode from the third on met the criterion
+    flagged = dataclasses.replace(back, success=[False, True, False, True, True])
+    assert flagged.L == 4 and flagged.to_dict()["L"] == 4
+
+
+def test_a_record_from_before_the_success_flags_reads_with_l_unknown(target, tiny_source):
+    run = run_transfer(target, tiny_source, "pilco", episodes=1, seed=3)
+    old = run.to_dict()
+    for key in ("L", "scale"):
+        del old[key]
+    old["episodes"] = [{k: v for k, v in e.items() if k != "success"}
+                       for e in old["episodes"]]
+    back = TransferRun.from_dict(old)
+    assert back.success is None and back.scale is None
+    assert not back.L_known and back.L is None and back.rpt.below_success is None
+    assert back.rpt.T == run.rpt.T and back.rewards == run.rewards

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from tk_casadi.cli import main
 from tk_casadi.transfer.artifact import load_source, shipped_source
@@ -36,7 +37,13 @@ def test_transfer_command_writes_run_and_plot(tmp_path, capsys):
     assert [e["kind"] for e in run["episodes"]] == ["given-policy", "policy"]
     assert run["episodes"][1]["n_prototypes"] == 8
     assert (tmp_path / "run.png").stat().st_size > 0
-    assert "tk_simple: R" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    # R, P, T on the target's scale (8 steps: at most 8, the cart-pole's success level
+    # over the 8 tested states: 8 exp(-0.08)); L from the episodes' success flags
+    assert run["scale"] == {"max_reward": 8.0,
+                            "success_reward": pytest.approx(8 * np.exp(-0.08), rel=1e-14)}
+    assert run["L"] is None and [e["success"] for e in run["episodes"]] == [False, False]
+    assert "tk_simple: R" in out and " L never " in out and "success level 7.38" in out
     bad = main(["transfer", "--source", str(tmp_path / "nowhere"), "--episodes", "1"])
     assert bad == 2 and "manifest.json" in capsys.readouterr().err
 
@@ -54,8 +61,11 @@ def test_demo_quick_runs_both_algorithms_in_two_processes(tmp_path, capsys):
                "--out", str(tmp_path / "demo.json")])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "| algorithm |" in out and "PILCO" in out and "TK_simple" in out
+    assert "| algorithm | seeds | R | P | T | L | learned |" in out
+    assert "PILCO" in out and "TK_simple" in out
+    assert "Success: the pole tip within 0.1 m of the upright target" in out
     runs = json.loads((tmp_path / "demo.json").read_text())
+    assert all(r["scale"]["max_reward"] == 10.0 and "L" in r for r in runs)
     assert [r["algorithm"] for r in runs] == ["tk_simple_residual", "pilco"]
     assert all(len(r["rewards"]) == 2 for r in runs)
     assert runs[0]["config"]["plant_params"]["pole_mass"] == 1.0
