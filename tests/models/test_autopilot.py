@@ -81,6 +81,8 @@ def test_flies_the_task_to_the_target(pilot, seed):
     assert err[0] > 2.0                       # starts on the ground at the origin
     assert err[-1] < 0.1                      # ... and ends at the target
     assert np.all(err[-10:] < 0.1)            # holding it for the last second
+    assert plant.success_criterion.met(plant, X)   # the task's success criterion (L)
+    assert err[30] < 0.01                     # within 0.01 m 3 s after take-off
     assert X[:, 2].min() > -1e-3              # never through the ground
     assert np.all(U >= plant.action_low) and np.all(U <= plant.action_high)
     np.testing.assert_allclose(r, [plant.reward(x) for x in X[1:]])
