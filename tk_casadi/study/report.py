@@ -1,17 +1,19 @@
 """A study's outputs: tables in the paper's layout, learning curves and ``report.md``.
 
 * ``table.md``: R, P, T and L per algorithm (rows) and target (column groups), R, P and
-  T as mean ± std over the seeds (std with ddof 0), T marked ``†`` for the seeds whose P
-  is below the task's success level, L as the seeds that learned (of those whose L is
+  T as mean ± std over the seeds (std with ddof 0), T marked ``†`` for the seeds that
+  settled at a failure (:attr:`~tk_casadi.transfer.runner.TransferRun.settled_at_failure`),
+  L as the seeds that learned (of those whose L is
   known) with the 95 % Wilson interval and the median L of those; the best of each
   column in bold: the highest mean R and P, the lowest mean T among the cells where
-  every seed converged above the success level, the most seeds learned;
+  every seed converged and none at a failure, the most seeds learned;
 * ``table.csv``: the same layout with numbers (``<target>_R_mean``, ``_R_std``, ...,
-  ``_T_nc`` the number of seeds that did not converge, ``_T_below_success``,
+  ``_T_nc`` the number of seeds that did not converge, ``_T_marked``,
   ``_learned``, ``_L_known``, ``_learned_low``, ``_learned_high``, ``_L_median``,
   ``_seeds``);
-* ``runs.csv``: one row per run (R, P, T, whether P is below the success level, L, wall
-  time, the rewards, the per-episode success flags);
+* ``runs.csv``: one row per run (R, P, T, whether P is below the success level and
+  whether T settled at a failure, L, wall time, the rewards, the per-episode success
+  flags);
 * ``curves.png``: per target, the mean reward per episode of each algorithm (top) and its
   standard deviation over the seeds (bottom), like the paper's Figures 2-4;
 * ``report.md``: every setting, our table, the paper's, both side by side per target, the
@@ -44,8 +46,8 @@ __all__ = ["Cell", "LearnedCell", "best_cells", "markdown_table", "paper_table",
 class Cell:
     """Mean, standard deviation (ddof 0) and count of one measure over seeds.
 
-    ``nc`` counts the seeds without a value (T not converged); ``marked`` the seeds with a
-    value whose P is below the task's success level (T only, shown as ``†``).
+    ``nc`` counts the seeds without a value (T not converged); ``marked`` the seeds whose
+    value is marked (T only: converged to a failure, shown as ``†``).
     """
 
     mean: float | None
@@ -121,7 +123,7 @@ def summarise(result) -> dict:
                     if (t.name, a, s) in result.runs]
             if not runs:
                 continue
-            marked = sum(r.rpt.T is not None and r.rpt.below_success is True for r in runs)
+            marked = sum(r.settled_at_failure for r in runs)
             out[(t.name, a)] = {"R": Cell.of([r.rpt.R for r in runs]),
                                 "P": Cell.of([r.rpt.P for r in runs]),
                                 "T": Cell.of([r.rpt.T for r in runs], marked),
@@ -233,7 +235,7 @@ def table_csv(result, stats: dict) -> str:
     head = ["algorithm", "label"]
     for t in cfg.targets:
         head += [f"{t.name}_{m}_{k}" for m in "RPT" for k in ("mean", "std")]
-        head += [f"{t.name}_T_nc", f"{t.name}_T_below_success", f"{t.name}_learned",
+        head += [f"{t.name}_T_nc", f"{t.name}_T_marked", f"{t.name}_learned",
                  f"{t.name}_L_known", f"{t.name}_learned_low", f"{t.name}_learned_high",
                  f"{t.name}_L_median", f"{t.name}_seeds"]
     rows = [head]
@@ -257,15 +259,15 @@ def table_csv(result, stats: dict) -> str:
 
 
 def runs_csv(result) -> str:
-    rows = [["target", "algorithm", "seed", "R", "P", "T", "P_below_success", "L",
-             "wall_seconds", "rewards", "success"]]
+    rows = [["target", "algorithm", "seed", "R", "P", "T", "P_below_success", "T_marked",
+             "L", "wall_seconds", "rewards", "success"]]
     for (t, a, s), run in sorted(result.runs.items(), key=lambda kv: (
             [x.name for x in result.config.targets].index(kv[0][0]),
             list(result.config.algorithms).index(kv[0][1]), kv[0][2])):
         R, P, T = run.rpt
         below = run.rpt.below_success
         rows.append([t, a, s, repr(R), repr(P), "" if T is None else T,
-                     "" if below is None else int(below),
+                     "" if below is None else int(below), int(run.settled_at_failure),
                      "?" if not run.L_known else ("" if run.L is None else run.L),
                      f"{run.wall_seconds:.3f}", " ".join(repr(r) for r in run.rewards),
                      "?" if run.success is None else " ".join(
@@ -360,7 +362,7 @@ def _settings(result, opts) -> list[str]:
                  "(tk_casadi.transfer.metrics)")
     lines += _success_lines(result)
     lines.append("- best in bold: highest mean R and P, lowest mean T among the cells where "
-                 "every seed converged above the success level, highest fraction of seeds "
+                 "every seed converged and none at a failure, highest fraction of seeds "
                  "learned")
     for note in cfg.notes:
         lines.append(f"- {note}")

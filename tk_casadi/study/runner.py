@@ -460,7 +460,7 @@ def _execute(config, executor, jobs, files, result, out, stream, tty) -> None:
         L = "?" if not run.L_known else ("never" if run.L is None else run.L)
         progress.run_done(job.key, run.wall_seconds,
                           f"R {R:.1f} P {P:.2f} T {'NC' if T is None else T}"
-                          f"{' (P below success)' if T and run.rpt.below_success else ''} "
+                          f"{' (settled at a failure)' if run.settled_at_failure else ''} "
                           f"L {L} ({format_seconds(run.wall_seconds)})")
 
     def on_error(job, exc) -> None:

@@ -29,7 +29,10 @@ episode got ``T = 1``.
 the task's success criterion (:meth:`~tk_casadi.plant.SuccessCriterion.least_reward`): a
 P below it means that at least one of the last three episodes failed the task, so T is
 then the time the curve took to settle at a failure. T keeps eq. 5 and is marked
-(:attr:`RPT.below_success`); L says whether and when the task was learned.
+(:attr:`RPT.below_success`; a transfer run with its episodes' success flags marks every T
+whose last three episodes did not all meet the criterion,
+:attr:`~tk_casadi.transfer.runner.TransferRun.settled_at_failure`); L says whether and when
+the task was learned.
 
 Eq. 4 takes P as the value *at convergence*; that only means something when the last three
 episodes agree, which is what rule 3 asks (a curve still rising, or one that dropped at the

@@ -21,9 +21,10 @@ MARK = "†"
 MEASURES_NOTE = (
     "R: summed reward over the target episodes; P: mean of the last three; T: first "
     "episode reaching 95 % of P (NC: not converged: the last three not within 10 % of P, "
-    "or P at or below 5 % of the maximum episode reward); " + MARK + ": T of a curve whose "
-    "P is below the task's success level (the least reward of an episode that meets the "
-    "success criterion), so at least one of its last three episodes failed the task; L: "
+    "or P at or below 5 % of the maximum episode reward); " + MARK + ": T of a curve that "
+    "settled at a failure: not all of its last three episodes met the task's success "
+    "criterion (where that was not recorded: its P is below the success level, the least "
+    "reward of an episode that meets the criterion, which implies it); L: "
     "the first target episode from which every later one met the success criterion "
     "(never: the last one did not; ?: not recorded); learned: seeds with an L, of those "
     "with a known L, and the 95 % Wilson interval of that fraction.")
@@ -49,10 +50,11 @@ def mean_std(values: Sequence[float | None]) -> str:
 
 
 def t_text(runs: Sequence[TransferRun]) -> str:
-    """T of the runs as :func:`mean_std` gives it, with the count of converged seeds whose
-    P is below the task's success level (``MARK``; a single run: ``"3 †"``)."""
+    """T of the runs as :func:`mean_std` gives it, with the count of converged seeds that
+    settled at a failure (``MARK``, :attr:`TransferRun.settled_at_failure`; a single run:
+    ``"3 †"``)."""
     text = mean_std([r.rpt.T for r in runs])
-    marked = sum(r.rpt.T is not None and r.rpt.below_success is True for r in runs)
+    marked = sum(r.settled_at_failure for r in runs)
     if not marked:
         return text
     if len(runs) == 1:

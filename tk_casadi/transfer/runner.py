@@ -152,6 +152,17 @@ class TransferRun:
         return self.success is not None and all(s is not None for s in self.success)
 
     @property
+    def settled_at_failure(self) -> bool:
+        """Whether T converged (eq. 5) to a failure: not all of the last three episodes
+        met the success criterion, or, where the flags are not known, P is below the
+        success level (which implies it). Tables mark such a T with a dagger."""
+        if self.rpt.T is None:
+            return False
+        if self.rpt.below_success:
+            return True
+        return self.L_known and not all(self.success[-3:])
+
+    @property
     def L(self) -> int | None:
         """The first target episode from which every later one met the task's success
         criterion (None: never learned, or not known: see :attr:`L_known`)."""

@@ -132,7 +132,7 @@ def test_the_target_must_fit_the_source(tiny_source):
 def test_a_run_carries_its_reward_scale_success_flags_and_l(target, tiny_source):
     """R, P, T on the target's scale (8-step episodes: at most 8; the cart-pole's success
     level); L and the flags from the real episodes; both survive the record."""
-    from tk_casadi.transfer.metrics import rpt
+    from tk_casadi.transfer.metrics import RPT, rpt
 
     run = run_transfer(target, tiny_source, "tk_simple", episodes=2, seed=3)
     steps = 8
@@ -149,6 +149,15 @@ def test_a_run_carries_its_reward_scale_success_flags_and_l(target, tiny_source)
     # L from the flags: every episode from the third on met the criterion
     flagged = dataclasses.replace(back, success=[False, True, False, True, True])
     assert flagged.L == 4 and flagged.to_dict()["L"] == 4
+    # T settled at a failure: converged, but not all of the last three did the task
+    level = run.scale["success_reward"]
+    high = dataclasses.replace(flagged, rpt=RPT(100.0, 7.9, 3, level),   # P above 7.38
+                               success=[False, False, True, True, True])
+    assert not high.settled_at_failure
+    assert dataclasses.replace(high, success=[False, True, True, False, True]
+                               ).settled_at_failure
+    assert dataclasses.replace(high, rpt=RPT(100.0, 7.0, 3, level)).settled_at_failure
+    assert not dataclasses.replace(high, rpt=RPT(100.0, 7.0, None, level)).settled_at_failure
 
 
 def test_a_record_from_before_the_success_flags_reads_with_l_unknown(target, tiny_source):
