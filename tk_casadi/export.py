@@ -111,9 +111,17 @@ _PURE = ("MXFunction", "SXFunction")
 
 
 def _prefix(name: str) -> str:
-    """A C identifier from a plant name (non-word characters become ``_``)."""
-    p = re.sub(r"\W", "_", str(name))
-    return p if re.match(r"[A-Za-z_]", p) else f"p_{p}"
+    """The Function-name prefix of a plant name: a C identifier CasADi accepts.
+
+    CasADi's Function names start with a letter and have no consecutive underscores
+    (``Function.check_name``); every exported name is ``<prefix>_<function>``. So each run
+    of characters other than ASCII letters and digits becomes one ``_``, leading and
+    trailing ``_`` are dropped, and a prefix that does not start with a letter gets
+    ``p_`` in front: ``cart_pole_`` -> ``cart_pole``, ``9lives`` -> ``p_9lives``,
+    ``gymnasium:Pendulum-v1`` -> ``gymnasium_Pendulum_v1``.
+    """
+    p = re.sub(r"[^A-Za-z0-9]+", "_", str(name)).strip("_")
+    return p if re.match(r"[A-Za-z]", p) else ("p_" + p if p else "p")
 
 
 def _array(d: Mapping, key: str, where: str, shape: tuple[int, ...] | None = None,

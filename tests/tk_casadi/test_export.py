@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -77,6 +78,22 @@ def test_functions_are_named_pure_mx_and_prefixed(bundle):
                    for g in f.function.find_functions())
         assert list(f.function.name_in()) == [n for n, _ in f.inputs]
         assert all(meaning for _, meaning in f.inputs + f.outputs)
+
+
+@pytest.mark.parametrize("name, prefix", [
+    ("cart_pole_", "cart_pole"), ("cart__pole", "cart_pole"), ("_hidden", "hidden"),
+    ("9lives", "p_9lives"), ("gymnasium:Pendulum-v1", "gymnasium_Pendulum_v1"),
+    ("pendule-à-roue", "pendule_roue"), ("___", "p")])
+def test_any_plant_name_gives_valid_function_names(bundle, tmp_path, name, prefix):
+    """CasADi refuses names with consecutive underscores or without a leading letter
+    (``cart_pole_`` + ``_policy``); the prefix is a valid C identifier and Function name."""
+    b = ex.ExportBundle(dataclasses.replace(bundle.plant, name=name), bundle.model,
+                        bundle.policy, bundle.theta)
+    assert b.prefix == prefix
+    ex.export(b, tmp_path, ("casadi",))
+    loaded = ex.load(tmp_path)
+    assert sorted(loaded.functions) == sorted(f"{prefix}_{n}" for n in NAMES)
+    assert loaded.plant.name == name
 
 
 def test_functions_match_independent_references(bundle, plant):
