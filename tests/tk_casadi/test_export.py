@@ -343,6 +343,133 @@ def test_export_replaces_an_export_but_not_another_folder(bundle, tmp_path):
     assert (other / "c" / "precious.c").is_file()
 
 
+# ------------------------------------------------- partial writes, replacing exports
+@pytest.fixture(scope="module")
+def run_file(bundle, plant, tmp_path_factory):
+    from tk_casadi.results import write_json_atomic
+
+    path = tmp_path_factory.mktemp("run") / "run.json"
+    return write_json_atomic(path, {"theta": bundle.theta.tolist(),
+                                    **ex.run_record(_log(bundle), plant)})
+
+
+_LIMITED = textwrap.dedent("""
+    import resource, signal, sys
+    # a write past the limit then fails with EFBIG instead of killing the process
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    limit = int(sys.argv[1])
+    hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    from tk_casadi.cli import main
+    sys.exit(main(sys.argv[2:]))
+""")
+
+
+def _export_limited(limit: int, *args: str) -> subprocess.CompletedProcess:
+    """``tk-casadi export ARGS`` in a process whose files may not grow beyond ``limit``."""
+    return subprocess.run([sys.executable, "-c", _LIMITED, str(limit), "export", *args],
+                          cwd=ROOT, capture_output=True, text=True)
+
+
+def _siblings(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.parent.iterdir() if p.name != folder.name)
+
+
+@pytest.mark.parametrize("limit, fmt, cut", [
+    (150 * 1024, "casadi", "casadi/cartpole_symbolic_gp_predict.casadi"),  # ulimit -f 150
+    (400 * 1024, "c", "c/cartpole_symbolic.c"),    # CasADi's code generator: no error
+])
+def test_a_file_written_in_part_fails_the_export(run_file, tmp_path, limit, fmt, cut):
+    """With a file-size limit (``ulimit -f``) the writers are cut short: the export fails
+    in one line naming the file, and writes no manifest of the cut files."""
+    out = tmp_path / "new" / "e"
+    res = _export_limited(limit, str(run_file), "--format", fmt, "--out", str(out))
+    assert res.returncode == 2, res.stdout + res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tk-casadi: error:"), res.stderr
+    assert str(out / cut) in lines[0]
+    assert not out.exists() and _siblings(out) == []
+
+
+@pytest.mark.parametrize("limit, fmt", [(150 * 1024, "casadi"), (400 * 1024, "c")])
+def test_a_failed_re_export_keeps_the_earlier_export(bundle, run_file, tmp_path, limit,
+                                                     fmt):
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi", "c"))
+    before = {p.relative_to(out).as_posix(): p.read_bytes()
+              for p in out.rglob("*") if p.is_file()}
+    res = _export_limited(limit, str(run_file), "--format", fmt, "--out", str(out))
+    assert res.returncode == 2, res.stdout + res.stderr
+    after = {p.relative_to(out).as_posix(): p.read_bytes()
+             for p in out.rglob("*") if p.is_file()}
+    assert after == before and _siblings(out) == []
+    assert ex.load(out).manifest["source"] == {"kind": "python"}
+    assert subprocess.run([sys.executable, "-m", "tk_casadi.cli", "export", str(run_file),
+                           "--format", fmt, "--out", str(out)], cwd=ROOT).returncode == 0
+    assert ex.verify(out)["source"]["kind"] == "run" and _siblings(out) == []
+
+
+def test_a_symlinked_subfolder_is_refused_before_anything_is_deleted(bundle, tmp_path):
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi",))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "precious.c").write_text("int main(void) { return 0; }")
+    (out / "c").symlink_to(elsewhere, target_is_directory=True)
+    manifest = (out / "manifest.json").read_bytes()
+    with pytest.raises(OptionError, match="symbolic link"):
+        ex.export(bundle, out, ("c",))
+    assert (out / "manifest.json").read_bytes() == manifest
+    assert (elsewhere / "precious.c").is_file() and (out / "c").is_symlink()
+    ex.load(out)
+    assert _siblings(out) == ["elsewhere"]
+
+
+def test_re_export_keeps_other_files_and_follows_a_linked_folder(bundle, tmp_path):
+    real = tmp_path / "real"
+    ex.export(bundle, real, ("c",))
+    (real / "NOTES.txt").write_text("mine")
+    link = tmp_path / "link"
+    link.symlink_to(real, target_is_directory=True)
+    ex.export(bundle, link, ("casadi",))
+    assert link.is_symlink() and (real / "NOTES.txt").read_text() == "mine"
+    assert not (real / "c").exists() and ex.load(real).manifest["formats"] == ["casadi"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OptionError, match="not a folder"):
+        ex.export(bundle, tmp_path / "file", ("casadi",))
+
+
+def test_written_files_are_casadis_own_and_round_trip(bundle, exported, tmp_path):
+    """The .casadi files hold the very bytes ``Function.save`` writes."""
+    for f in ex.build_functions(bundle):
+        f.function.save(str(tmp_path / "x.casadi"))
+        assert ((exported / "casadi" / f"{f.name}.casadi").read_bytes()
+                == (tmp_path / "x.casadi").read_bytes())
+
+
+def test_c_completeness_check_refuses_every_truncation(bundle, exported):
+    """Every cut of the generated C source or header is refused: the check that catches
+    CasADi's code generator writing a file in part (it reports nothing)."""
+    fns = ex.build_functions(bundle)
+    cg = ca.CodeGenerator("cartpole_symbolic.c", {"with_header": True})
+    for f in fns:
+        cg.add(f.function)
+    body = cg.dump()
+    names = [f.name for f in fns]
+    source = (exported / "c" / "cartpole_symbolic.c").read_text()
+    header = (exported / "c" / "cartpole_symbolic.h").read_text()
+    assert ex._c_source_problem(source, body) is None
+    assert ex._c_header_problem(header, names) is None
+    rng = np.random.default_rng(0)
+    cuts = sorted(set(range(len(source) - 400, len(source)))
+                  | set(range(0, 400)) | set(rng.integers(0, len(source), 200).tolist()))
+    for k in cuts:
+        assert ex._c_source_problem(source[:k], body) is not None, k
+    for k in range(len(header)):
+        assert ex._c_header_problem(header[:k], names) is not None, k
+
+
 # ------------------------------------------------------------- sources of data
 def _log(bundle) -> LearningLog:
     return LearningLog(plant_name="cartpole_symbolic", records=[], policy=bundle.policy,
