@@ -56,6 +56,7 @@ received from someone you trust, as you would a Python file.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -933,14 +934,19 @@ def _move_into_place(stage: Path, target: Path) -> None:
                 os.rename(stage / name, target / name)
                 moved_new.append(name)
     except OSError as exc:
-        try:
-            for name in reversed(moved_new):
+        kept = []
+        for name in reversed(moved_new):
+            with contextlib.suppress(OSError):  # then the earlier entry stays aside too
                 os.rename(target / name, stage / name)
-            for name in reversed(moved_old):
+        for name in reversed(moved_old):
+            try:
                 os.rename(old / name, target / name)
-        except OSError:
+            except OSError:
+                kept.append(name)
+        if kept:
             raise ExportError(target, f"could not move the new export into place ({exc}), "
-                                      f"nor the earlier one back: it is in {old}") from exc
+                                      f"nor put back the earlier export's "
+                                      f"{', '.join(kept)}: they are in {old}") from exc
         old.rmdir()
         raise ExportError(target, f"could not move the new export into place ({exc}); the "
                                   f"earlier export is unchanged") from exc

@@ -409,6 +409,46 @@ def test_a_failed_re_export_keeps_the_earlier_export(bundle, run_file, tmp_path,
     assert ex.verify(out)["source"]["kind"] == "run" and _siblings(out) == []
 
 
+@pytest.mark.parametrize("back_too", [False, True])
+def test_a_failed_rename_into_place_puts_the_earlier_export_back(bundle, tmp_path,
+                                                                 monkeypatch, back_too):
+    """Moving the new casadi/ in fails (after c/ was moved): the earlier export is put
+    back; if putting it back fails too, the message says where it is."""
+    import errno
+    import os
+
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi", "c"))
+
+    def files(folder):
+        return {p.relative_to(folder).as_posix(): p.read_bytes()
+                for p in folder.rglob("*") if p.is_file()}
+
+    before = files(out)
+    rename = os.rename
+
+    def failing(src, dst):
+        if Path(dst) == out / "casadi" and (back_too or ".export-" in str(src)):
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        rename(src, dst)
+
+    monkeypatch.setattr(os, "rename", failing)
+    with pytest.raises(ExportError) as err:
+        ex.export(bundle, out, ("casadi",))
+    monkeypatch.undo()
+    if not back_too:
+        assert "earlier export is unchanged" in str(err.value)
+        assert files(out) == before and _siblings(out) == []
+        ex.load(out)
+    else:
+        [old] = _siblings(out)
+        assert old.startswith(".e.old-") and f"casadi: they are in {tmp_path / old}" in str(
+            err.value)
+        assert {**files(out), **files(tmp_path / old)} == before
+        with pytest.raises(ExportMissingError):
+            ex.load(out)
+
+
 def test_a_symlinked_subfolder_is_refused_before_anything_is_deleted(bundle, tmp_path):
     out = tmp_path / "e"
     ex.export(bundle, out, ("casadi",))
