@@ -1060,6 +1060,9 @@ def _read_manifest(path: Path) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ExportFormatError(path, f"not a readable JSON manifest ({exc})") from None
+    except RecursionError:
+        raise ExportFormatError(path, "not a manifest: its JSON is nested too deeply to "
+                                      "read") from None
     if not isinstance(manifest, dict):
         raise ExportFormatError(path, "the manifest is not a JSON object")
     if manifest.get("format") != FORMAT:
@@ -1070,7 +1073,12 @@ def _read_manifest(path: Path) -> dict:
                                        f"is not supported (this tk_casadi reads "
                                        f"{FORMAT_VERSION})")
     recorded = manifest.pop("manifest_sha256", None)
-    if recorded != json_sha256(manifest):
+    try:
+        actual = json_sha256(manifest)
+    except RecursionError:
+        raise ExportFormatError(path, "not a manifest: its JSON is nested too deeply to "
+                                      "read") from None
+    if recorded != actual:
         raise ExportChecksumError(path, "the manifest's content does not match its "
                                         "manifest_sha256 (edited or damaged)")
     for key, kind in (("functions", dict), ("plant", dict), ("model", dict),
@@ -1103,8 +1111,16 @@ def _check_signatures(manifest: dict, path: Path) -> PlantInfo:
         try:
             got_in = [e["shape"] for e in entry["inputs"]]
             got_out = [e["shape"] for e in entry["outputs"]]
+            named = all(isinstance(e["name"], str)
+                        for e in entry["inputs"] + entry["outputs"])
         except (KeyError, TypeError):
-            raise ExportFormatError(path, f"function {name}: malformed signature") from None
+            named = False
+        if not named:
+            raise ExportFormatError(path, f"function {name}: malformed signature (inputs "
+                                          f"and outputs need a name and a shape)")
+        if "file" in entry and not isinstance(entry["file"], str):
+            raise ExportFormatError(path, f"function {name}: 'file' must be a path string, "
+                                          f"got {entry['file']!r}")
         if got_in != ins or got_out != outs:
             raise ExportFormatError(path, f"function {name}: shapes {got_in} -> {got_out} "
                                           f"do not fit the plant ({ins} -> {outs})")
@@ -1129,6 +1145,9 @@ def verify(directory: str | os.PathLike) -> dict:
     _check_signatures(manifest, mpath)
     root = where.resolve()
     for rel, sha in sorted(manifest["files"].items()):
+        if not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
+            raise ExportFormatError(mpath, f"the checksum of {rel!r} is not a SHA-256 hex "
+                                           f"string: {sha!r}")
         path = where / rel
         try:
             inside = path.resolve().is_relative_to(root)
@@ -1202,6 +1221,9 @@ def load(directory: str | os.PathLike) -> LoadedExport:
     info = PlantInfo.from_dict(manifest["plant"])
     functions = {}
     for name, entry in manifest["functions"].items():
+        if "file" not in entry:
+            raise ExportFormatError(mpath, f"function {name}: no 'file' though the export's "
+                                           f"formats include 'casadi'")
         path = where / entry["file"]
         try:
             f = ca.Function.load(str(path))

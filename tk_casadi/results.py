@@ -156,6 +156,9 @@ def read_json(path: str | os.PathLike) -> Any:
         return json.loads(path.read_text(), parse_constant=_reject)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise DataError(f"{path}: not a valid JSON result file ({exc})") from exc
+    except RecursionError:
+        raise DataError(f"{path}: not a valid JSON result file (nested too deeply to "
+                        f"read)") from None
 
 
 def write_result(path: str | os.PathLike, payload: Mapping, config: Mapping) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -320,6 +321,57 @@ def test_edited_or_inconsistent_manifest_is_refused(exported, tmp_path):
     assert issubclass(ExportFormatError, ExportError) and issubclass(ExportError, DataError)
 
 
+def test_a_deeply_nested_manifest_is_refused_in_one_line(exported, bundle, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    (d / "manifest.json").write_text('{"format": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ExportFormatError, match="manifest.json.*nested"):
+        ex.load(d)
+    with pytest.raises(OptionError, match="holds no tk_casadi export"):
+        ex.export(bundle, d, ("casadi",))
+
+
+def _no_file(m):
+    del m["functions"]["cartpole_symbolic_policy"]["file"]
+
+
+def _list_file(m):
+    m["functions"]["cartpole_symbolic_policy"]["file"] = ["casadi", "x.casadi"]
+
+
+def _entry_not_object(m):
+    m["functions"]["cartpole_symbolic_policy"] = "policy"
+
+
+def _input_without_name(m):
+    del m["functions"]["cartpole_symbolic_policy"]["inputs"][0]["name"]
+
+
+def _files_not_strings(m):
+    m["files"]["casadi/cartpole_symbolic_policy.casadi"] = 7
+
+
+def _plant_params_list(m):
+    m["plant"]["params"] = [1, 2]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_no_file, "cartpole_symbolic_policy: no 'file'"),
+    (_list_file, "cartpole_symbolic_policy: 'file' must be a path string"),
+    (_entry_not_object, "cartpole_symbolic_policy: malformed signature"),
+    (_input_without_name, "cartpole_symbolic_policy: malformed signature"),
+    (_files_not_strings, "checksum of 'casadi/cartpole_symbolic_policy.casadi'"),
+    (_plant_params_list, "plant section"),
+])
+def test_a_malformed_manifest_entry_is_an_export_error(exported, tmp_path, edit, message):
+    """Consistent (re-sealed) manifests with malformed entries: one ExportFormatError
+    naming the manifest and the entry, never a KeyError or TypeError."""
+    d = _copy(exported, tmp_path / "e")
+    _rewrite_manifest(d, edit)
+    with pytest.raises(ExportFormatError, match=re.escape(message)) as err:
+        ex.load(d)
+    assert err.value.path == d / "manifest.json"
+
+
 def test_c_only_export_verifies_but_does_not_load(bundle, tmp_path):
     ex.export(bundle, tmp_path, ("c",))
     manifest = ex.verify(tmp_path)
@@ -539,6 +591,18 @@ def test_run_file_round_trip_rebuilds_the_same_model(bundle, plant, tmp_path):
     write_json_atomic(tmp_path / "bad.json", {"theta": bundle.theta.tolist(), **bad})
     with pytest.raises(DataError, match="bad.json"):
         ex.read_run(tmp_path / "bad.json")
+
+
+def test_a_deeply_nested_run_file_is_refused_in_one_line(tmp_path, capsys):
+    from tk_casadi.cli import main
+
+    run = tmp_path / "run.json"
+    run.write_text('{"plant_info": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(DataError, match="run.json.*nested"):
+        ex.read_run(run)
+    assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nested" in err[0]
 
 
 def test_bundle_checks_sizes(bundle):
