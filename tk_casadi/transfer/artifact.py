@@ -314,6 +314,9 @@ def _read_manifest(path: Path) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ArtifactFormatError(path, f"not a readable JSON manifest ({exc})") from None
+    except RecursionError:
+        raise ArtifactFormatError(path, "not a manifest: its JSON is nested too deeply to "
+                                        "read") from None
     if not isinstance(manifest, dict):
         raise ArtifactFormatError(path, "the manifest is not a JSON object")
     if manifest.get("format") != FORMAT:
@@ -323,7 +326,12 @@ def _read_manifest(path: Path) -> dict:
         raise ArtifactFormatError(path, f"format_version {manifest.get('format_version')!r} "
                                         f"is not supported (expected {FORMAT_VERSION})")
     recorded = manifest.pop("manifest_sha256", None)
-    if recorded != json_sha256(manifest):
+    try:
+        actual = json_sha256(manifest)
+    except RecursionError:
+        raise ArtifactFormatError(path, "not a manifest: its JSON is nested too deeply to "
+                                        "read") from None
+    if recorded != actual:
         raise ArtifactChecksumError(path, "the manifest's content does not match its "
                                           "manifest_sha256 (edited or damaged)")
     for key in ("plant", "policy", "transitions", "files"):
@@ -345,12 +353,17 @@ def _read_npz(path: Path, expected_sha: str | None, keys: tuple[str, ...]) -> di
             missing = [k for k in keys if k not in npz.files]
             if missing:
                 raise ArtifactFormatError(path, f"arrays {missing} are missing")
-            return {k: np.array(npz[k]) for k in keys}
+            arrays = {k: np.array(npz[k]) for k in keys}
     except ArtifactError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise ArtifactFormatError(path, f"not a readable .npz without pickled objects "
                                         f"({exc})") from None
+    for k, a in arrays.items():  # save_source writes integers and floats only
+        if a.dtype.kind not in "iuf":
+            raise ArtifactFormatError(path, f"array {k} must hold real numbers, got dtype "
+                                            f"{a.dtype}")
+    return arrays
 
 
 def _check_shapes(art: SourceArtifact, where: Path) -> None:
