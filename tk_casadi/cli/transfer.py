@@ -82,7 +82,17 @@ def _one_source(job: dict) -> dict:
             "m": int(len(log.inputs_targets()[0])), "seconds": time.perf_counter() - t0}
 
 
+def _check_run_lengths(horizon: int | None, episode_steps: int | None) -> None:
+    """Refuse a ``--horizon`` or ``--episode-steps`` below 1 as ``learn`` does (with
+    :class:`~tk_casadi.learner.LearnerOptions`' message), before any process starts;
+    None keeps the default."""
+    from tk_casadi.learner import LearnerOptions
+
+    LearnerOptions(horizon=horizon, episode_steps=episode_steps)
+
+
 def _cmd_source(args) -> int:
+    _check_run_lengths(args.horizon, args.episode_steps)
     check_writable(Path(args.out) / "manifest.json")
     job = {"plant": args.plant, "params": parse_params(args.param, args.plant),
            "seed": args.seed,
@@ -108,12 +118,11 @@ def _one_run(job: dict) -> dict:
     source = load_source(job["source"])
     plant = models.load(job["plant"], **job["params"])
     opts = target_options(source, job["episodes"], max_iter=job.get("max_iter"))
-    if job.get("horizon") or job.get("episode_steps"):
+    given = {k: job[k] for k in ("horizon", "episode_steps") if job.get(k) is not None}
+    if given:  # None: the source run's setting
         import dataclasses
 
-        opts = dataclasses.replace(opts, horizon=job.get("horizon") or opts.horizon,
-                                   episode_steps=job.get("episode_steps")
-                                   or opts.episode_steps)
+        opts = dataclasses.replace(opts, **given)
     label = job.get("label", job["algorithm"])
     run = run_transfer(plant, source, job["algorithm"], job["episodes"], job["seed"],
                        options=opts, on_episode=progress_printer(label))
@@ -127,6 +136,7 @@ def _cmd_transfer(args) -> int:
     from tk_casadi.transfer.runner import TransferRun
 
     params = parse_params(args.param, args.plant)
+    _check_run_lengths(args.horizon, args.episode_steps)
     check_writable(args.out, args.plot)
     job = {"source": args.source, "plant": args.plant, "params": params,
            "algorithm": args.algorithm, "episodes": args.episodes, "seed": args.seed,
