@@ -29,8 +29,8 @@ import numpy as np
 from tk_casadi.errors import DataError, OptionError
 from tk_casadi.learner import EpisodeRecord, LearningLog
 
-__all__ = ["plot_learning", "plot_trajectory", "render_episode", "render_frames",
-           "write_video"]
+__all__ = ["check_video", "plot_learning", "plot_trajectory", "render_episode",
+           "render_frames", "write_video"]
 
 _RENDER_HELP = ("rendering needs MuJoCo's offscreen renderer: set MUJOCO_GL=egl (Debian: "
                 "libegl1 libegl-mesa0 libgl1-mesa-dri) or MUJOCO_GL=osmesa (libosmesa6) "
@@ -193,7 +193,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
         raise DataError("no frames to write")
     if not (fps > 0):
         raise OptionError(f"fps must be > 0, got {fps!r}")
-    suffix = path.suffix.lower()
+    suffix = _video_kind(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":
         from PIL import Image
@@ -202,19 +202,36 @@ def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: floa
         images[0].save(path, save_all=True, append_images=images[1:], loop=0,
                        duration=max(1, round(1000 / fps)))
         return path
-    if suffix == ".mp4":
-        ffmpeg = shutil.which("ffmpeg")
-        if ffmpeg is None:
-            raise OptionError("writing MP4 needs ffmpeg on the PATH (Debian: ffmpeg); "
-                              "write a .gif instead")
-        h, w = np.asarray(frames[0]).shape[:2]
-        cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-               "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
-               "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(path)]
-        data = b"".join(np.ascontiguousarray(f, np.uint8).tobytes() for f in frames)
-        subprocess.run(cmd, input=data, check=True)
-        return path
-    raise OptionError(f"video file must end in .gif or .mp4, got {path.name!r}")
+    h, w = np.asarray(frames[0]).shape[:2]  # .mp4, with ffmpeg (checked above)
+    cmd = [shutil.which("ffmpeg"), "-y", "-loglevel", "error", "-f", "rawvideo",
+           "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-",
+           "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(path)]
+    data = b"".join(np.ascontiguousarray(f, np.uint8).tobytes() for f in frames)
+    subprocess.run(cmd, input=data, check=True)
+    return path
+
+
+def _video_kind(path: Path) -> str:
+    """``.gif`` or ``.mp4`` (OptionError for another suffix, or an MP4 without ffmpeg)."""
+    suffix = path.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise OptionError(f"video file must end in .gif or .mp4, got {path.name!r}")
+    if suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise OptionError("writing MP4 needs ffmpeg on the PATH (Debian: ffmpeg); "
+                          "write a .gif instead")
+    return suffix
+
+
+def check_video(plant, path: str | os.PathLike) -> None:
+    """Raise OptionError now if :func:`render_episode` of ``plant`` to ``path`` would
+    fail later: a suffix other than ``.gif``/``.mp4``, no ffmpeg for an MP4, a plant
+    without MuJoCo physics, or no working renderer (one small frame of the initial mean
+    state is rendered; the plant is reset to that state).
+
+    Commands call it before the first episode, so that a run is not lost to its video.
+    """
+    _video_kind(Path(path))
+    render_frames(plant, np.asarray(plant.initial_mean)[None, :], width=16, height=16)
 
 
 def render_episode(plant, states: np.ndarray, path: str | os.PathLike,

@@ -104,6 +104,10 @@ def _cmd_learn(args) -> int:
     overrides = parse_params(args.param, args.plant)
     check_writable(args.out, args.plot, args.video)
     plant = models.load(args.plant, **overrides)
+    if args.video:
+        from tk_casadi.viz import check_video
+
+        check_video(plant, args.video)
     opts = LearnerOptions(episodes=args.episodes, n_basis=args.basis, horizon=args.horizon,
                           gp=GPFitOptions(), search=SearchOptions(max_iter=args.max_iter,
                                                                   max_wall_time=args.max_time))
