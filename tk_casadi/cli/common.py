@@ -32,8 +32,8 @@ import numpy as np
 
 from tk_casadi.errors import FileError, OptionError, TkCasadiError
 
-__all__ = ["REPORTED_ERRORS", "OutputPathError", "check_writable", "parse_params",
-           "save_output"]
+__all__ = ["REPORTED_ERRORS", "OutputPathError", "check_plant_params", "check_writable",
+           "parse_params", "save_output"]
 
 #: errors reported as ``tk-casadi: error: ...`` (exit status 1) instead of a traceback
 REPORTED_ERRORS: tuple[type[BaseException], ...] = (
@@ -131,6 +131,28 @@ def parse_params(items: Iterable[str] | None, plant: str) -> dict:
                               f"{', '.join(sorted(fields))}")
         overrides[key] = _convert(key, fields[key], val)
     return overrides
+
+
+def check_plant_params(plant: str, params: dict):
+    """The parameter dataclass of ``plant`` built from ``params`` (a dict read from a
+    file, e.g. a source artefact's), checked as ``models.load`` would check it.
+
+    Raises
+    ------
+    OptionError
+        Naming an unknown parameter (the known ones listed) or an invalid value.
+    UnknownPlantError
+        For an unknown plant.
+    """
+    import models
+
+    params_type = type(models.default_params(plant))
+    names = {f.name for f in dataclasses.fields(params_type)}
+    unknown = sorted(set(params) - names)
+    if unknown:
+        raise OptionError(f"unknown parameter(s) {unknown} of {plant}; it has "
+                          f"{', '.join(sorted(names))}")
+    return params_type(**params)
 
 
 def check_writable(*paths: str | os.PathLike | None) -> None:

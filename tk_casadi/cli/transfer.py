@@ -23,7 +23,8 @@ import os
 import time
 from pathlib import Path
 
-from tk_casadi.cli.common import check_writable, parse_params, save_output
+from tk_casadi.cli.common import check_plant_params, check_writable, parse_params, save_output
+from tk_casadi.errors import ArtifactFormatError, OptionError
 
 __all__ = ["DEMO_ALGORITHM", "add_commands", "progress_printer", "run_in_processes"]
 
@@ -167,8 +168,20 @@ def _cmd_demo(args) -> int:
     check_writable(args.plot, args.out)
     src_dir = Path(args.source) if args.source else shipped_source()
     source = load_source(src_dir)
-    mass = float(source.plant_params.get("pole_mass", 0.5))
+    try:
+        source_params = check_plant_params(source.plant_name, source.plant_params)
+    except OptionError as exc:
+        raise ArtifactFormatError(src_dir / "manifest.json", f"plant parameters: {exc}"
+                                  ) from None
+    if not hasattr(source_params, "pole_mass"):
+        raise OptionError(f"the demo changes the pole mass; the source's plant "
+                          f"{source.plant_name} has none")
+    mass = source_params.pole_mass
     params = dict(source.plant_params, pole_mass=args.factor * mass)
+    try:
+        check_plant_params(source.plant_name, params)
+    except OptionError as exc:
+        raise OptionError(f"--factor {args.factor:g} gives no valid target: {exc}") from None
     episodes, max_iter, horizon, steps = args.episodes, args.max_iter, None, None
     if args.quick:
         episodes, max_iter, horizon, steps = 1, 3, 10, 10
