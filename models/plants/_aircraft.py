@@ -112,9 +112,15 @@ class GroundParams:
         f.real(*(fld.name for fld in dataclasses.fields(self) if fld.name != "episode_steps"))
         f.integer("episode_steps", minimum=1)
         f.real("ground_effect_cap", above=0.0, below=1.0)
+        # negative damping or friction would feed energy into the craft
+        f.real("contact_damping_ratio", "ground_friction", "levelling_damping_ratio",
+               minimum=0.0)
 
     def _check_positive(self, *names: str) -> None:
         Fields(self).real(*names, above=0.0)
+
+    def _check_non_negative(self, *names: str) -> None:
+        Fields(self).real(*names, minimum=0.0)
 
 
 def smooth_clip01(c, eps: float):

@@ -99,6 +99,8 @@ class HelicopterParams(air.GroundParams):
             "contact_frequency", "contact_smoothing", "friction_slip_speed",
             "levelling_frequency", "dt", "reward_width",
         )
+        # drag and damping take energy out: negative values would feed it in
+        self._check_non_negative("linear_drag", "roll_pitch_damping", "yaw_damping")
 
 
 class Helicopter(air.AircraftMixin, SymbolicPlant):

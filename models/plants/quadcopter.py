@@ -96,6 +96,8 @@ class QuadcopterParams(air.GroundParams):
             "contact_frequency", "contact_smoothing", "friction_slip_speed",
             "levelling_frequency", "dt", "reward_width",
         )
+        # drag and damping take energy out: negative values would feed it in
+        self._check_non_negative("linear_drag", "angular_drag")
 
 
 class Quadcopter(air.AircraftMixin, SymbolicPlant):

@@ -17,6 +17,7 @@ from scipy.optimize import brentq
 import models
 from models.autopilot import hover_trim
 from models.plants._aircraft import ground_effect_gain, smooth_clip01
+from tk_casadi.errors import OptionError
 
 AIRCRAFT = ("quadcopter", "helicopter")
 
@@ -308,6 +309,24 @@ def test_unknown_parameter_raises_type_error(name):
 def test_invalid_parameter_values_fail_early(name, field, value, error):
     with pytest.raises(error, match=field):
         models.load(name, **{field: value})
+
+
+_DISSIPATIVE = {
+    "quadcopter": ("contact_damping_ratio", "ground_friction", "levelling_damping_ratio",
+                   "linear_drag", "angular_drag"),
+    "helicopter": ("contact_damping_ratio", "ground_friction", "levelling_damping_ratio",
+                   "linear_drag", "roll_pitch_damping", "yaw_damping"),
+}
+
+
+@pytest.mark.parametrize("name, field", [(n, f) for n, fs in _DISSIPATIVE.items()
+                                         for f in fs])
+def test_negative_damping_friction_and_drag_are_refused(name, field):
+    """Negative damping, friction or drag would feed energy in (the cart-pole refuses a
+    negative friction the same way); zero, a loss-free craft, is allowed."""
+    with pytest.raises(OptionError, match=rf"{field} must be a finite number >= 0"):
+        models.load(name, **{field: -0.1})
+    assert getattr(models.load(name, **{field: 0.0}).params, field) == 0.0
 
 
 def test_parameters_reach_the_dynamics():
