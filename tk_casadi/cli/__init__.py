@@ -1,5 +1,4 @@
-"""Command-line interface: ``tk-casadi plants | demo | source | transfer | learn | export |
-study | gp-demo``.
+"""The ``tk-casadi`` command: the library's jobs from a shell.
 
 * ``plants`` lists the registered plants and their parameters.
 * ``demo`` is the main job, the Trapper Keeper transfer demo (cart-pole pole 0.5 kg ->
@@ -13,6 +12,8 @@ study | gp-demo``.
   (:mod:`tk_casadi.cli.export`, which also writes ``learn``'s files, plots and videos).
 * ``study`` runs one of the paper's studies, resumable, on local processes or a Dask
   cluster (:mod:`tk_casadi.cli.study`).
+
+``tk-casadi --help`` shows :data:`DESCRIPTION` and :data:`EPILOG` (plain text).
 """
 
 from __future__ import annotations
@@ -24,7 +25,25 @@ import time
 
 import numpy as np
 
-__all__ = ["main"]
+__all__ = ["DESCRIPTION", "EPILOG", "main"]
+
+#: what ``tk-casadi --help`` says first
+DESCRIPTION = ("Trapper Keeper transfer learning on a PILCO-style learner: Gaussian-process "
+               "dynamics models, moment matching and policy search written as CasADi "
+               "graphs and solved with IPOPT.")
+#: what ``tk-casadi --help`` says last: where to start
+EPILOG = """\
+examples:
+  tk-casadi demo                          transfer a cart-pole policy to a pole twice as
+                                          heavy, against PILCO from scratch
+  tk-casadi learn --plant cartpole --out run.json
+                                          learn a swing-up, keep model and policy
+  tk-casadi export run.json --format c --out run_export
+                                          the learned model and policy as C code
+  tk-casadi study cartpole --quick        a small version of one of the paper's studies
+
+Each command has its own options: tk-casadi COMMAND --help.
+"""
 
 
 def _cmd_plants(args) -> int:
@@ -127,7 +146,12 @@ def _cmd_learn(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tk-casadi`` command."""
-    parser = argparse.ArgumentParser(prog="tk-casadi", description=__doc__.splitlines()[0])
+    import textwrap
+
+    parser = argparse.ArgumentParser(prog="tk-casadi",
+                                     description=textwrap.fill(DESCRIPTION, 79),
+                                     epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("plants", help="list the registered plants")
     p = sub.add_parser("gp-demo", help="short GP-dynamics demo on the cart-pole")
