@@ -150,18 +150,42 @@ def test_check_pure_refuses_the_compiled_routine(bundle):
 # ---------------------------------------------------------------------- C code
 @pytest.fixture(scope="module")
 def c_program(exported):
+    """The example program built by the manifest's own build command, as shipped (-O2)."""
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     manifest = json.loads((exported / "manifest.json").read_text())
     cdir = exported / manifest["c"]["build_directory"]
-    # the manifest's own build line, at -O0 to keep the suite fast (-O2 compiles the same
-    # code, in ~6 s instead of ~1 s; the export tutorial runs the line as written)
-    cmd = manifest["c"]["build"].replace("-O2", "-O0")
-    subprocess.run(cmd, shell=True, cwd=cdir, check=True, capture_output=True)
+    assert manifest["c"]["build"].startswith("gcc -O2 ")
+    subprocess.run(manifest["c"]["build"], shell=True, cwd=cdir, check=True,
+                   capture_output=True)
     return cdir / "cartpole_symbolic_example"
 
 
-def test_generated_c_agrees_with_python_to_1e10(bundle, c_program):
+def _c_tolerance(fun: ca.Function, args: list, n_sum: int) -> list[float]:
+    """Per output: how far the C build may be from CasADi's own evaluation.
+
+    ``10 x`` the rounding floor (the largest change of the output when the inputs move
+    by a relative rounding error, 2e-16, over four draws: GP variances cancel large
+    terms, so this floor reaches 1e-9 for S of the moments) plus ``n_sum eps |output|``,
+    the worst-case bound of summing ``n_sum`` terms in another order (another compiler or
+    CPU may reassociate or fuse the sums over the training points).
+    """
+    want = [np.array(w) for w in fun.call(args)]
+    floor = [0.0] * len(want)
+    for k in range(4):
+        r = np.random.default_rng(100 + k)
+        moved = [a * (1 + 2e-16 * r.standard_normal(np.shape(a))) for a in args]
+        got = [np.array(w) for w in fun.call(moved)]
+        floor = [max(f, float(np.max(np.abs(g - w)))) for f, g, w in
+                 zip(floor, got, want, strict=True)]
+    eps = np.finfo(float).eps
+    return [10 * f + n_sum * eps * float(np.max(np.abs(w)))
+            for f, w in zip(floor, want, strict=True)]
+
+
+def test_generated_c_agrees_with_casadi_to_its_rounding_floor(bundle, c_program):
+    """Every exported Function, built as the manifest says, against CasADi's evaluation
+    (on the development machine, x86-64 with GCC, they agree to the last bit)."""
     rng = np.random.default_rng(11)
     for f in ex.build_functions(bundle):
         fun = f.function
@@ -172,20 +196,39 @@ def test_generated_c_agrees_with_python_to_1e10(bundle, c_program):
                                  capture_output=True, check=True)
             lines = run.stdout.strip().splitlines()
             want = fun.call(args)
+            tol = _c_tolerance(fun, args, bundle.model.n_points)
             assert len(lines) == fun.n_out(), f.name
-            for line, w in zip(lines, want, strict=True):
+            for line, w, t in zip(lines, want, tol, strict=True):
                 got = np.array(line.split(), dtype=float)
                 np.testing.assert_allclose(got, np.array(ca.DM(w).nonzeros()), rtol=0,
-                                           atol=1e-10, err_msg=f.name)
+                                           atol=t, err_msg=f.name)
 
 
-def test_example_main_runs_the_policy_at_the_initial_state(bundle, c_program):
+def _printed(values: np.ndarray) -> float:
+    """Half a unit in the last digit of ``%.6g``: how far a printed value may be off."""
+    v = np.abs(np.asarray(values, float))
+    return 0.5 * 10.0 ** (np.floor(np.log10(np.where(v > 0, v, 1e-300))) - 5)
+
+
+def test_example_main_runs_the_policy_and_the_model_at_the_initial_state(bundle,
+                                                                         c_program):
+    """main.c prints the action and the predicted next state at the initial mean with
+    %.6g: they are CasADi's to half a unit in the last printed digit (plus the C build's
+    rounding tolerance)."""
     run = subprocess.run([str(c_program)], text=True, capture_output=True, check=True)
     lines = run.stdout.splitlines()
-    u = float(lines[1].split()[1])
-    want = rc.action_np(bundle.policy, bundle.theta,
-                        augmented_inputs(bundle.plant.spec(), bundle.plant.initial_mean))
-    assert u == pytest.approx(float(want[0, 0]), abs=1e-5)  # printed with %.6g
+    fn = {f.name.removeprefix("cartpole_symbolic_"): f.function
+          for f in ex.build_functions(bundle)}
+    x0 = bundle.plant.initial_mean
+    u = np.array(lines[1].split()[1:], dtype=float)
+    want_u = np.array(fn["policy"](x0)).ravel()
+    [tol_u] = _c_tolerance(fn["policy"], [x0], bundle.model.n_points)
+    assert np.all(np.abs(u - want_u) <= _printed(want_u) + tol_u)
+    assert lines[2].startswith("predicted next state")
+    x1 = np.array(lines[2].split()[3:], dtype=float)
+    want_x1 = np.array(fn["dynamics"](x0, want_u)[0]).ravel()
+    tol_x1 = _c_tolerance(fn["dynamics"], [x0, want_u], bundle.model.n_points)[0]
+    assert np.all(np.abs(x1 - want_x1) <= _printed(want_x1) + tol_x1)
     assert subprocess.run([str(c_program), "nope"], capture_output=True).returncode == 2
 
 
