@@ -48,7 +48,7 @@ import numpy as np
 
 from models.base import Plant, SymbolicPlant
 from models.registry import register
-from tk_casadi.errors import PhysicsError
+from tk_casadi.errors import OptionError, PhysicsError
 from tk_casadi.plant import SaturatingReward
 from tk_casadi.validation import Fields
 
@@ -120,6 +120,14 @@ class CartPoleParams:
                "initial_std", above=0.0)
         f.real("friction", "gravity", minimum=0.0)
         f.integer("episode_steps", "substeps", minimum=1)
+        with np.errstate(over="ignore"):  # quantities the plants compute from these
+            variance = np.float64(self.initial_std) ** 2
+            inertia = np.float64(self.pole_mass) * np.float64(self.pole_length) ** 2
+        f.require(bool(np.isfinite(variance)), f"is too large: its square, the initial "
+                  f"variance, overflows (got {self.initial_std!r})", field="initial_std")
+        f.require(bool(np.isfinite(inertia)), f"pole_mass * pole_length**2 (the pole's "
+                  f"inertia) overflows (pole_mass = {self.pole_mass!r}, pole_length = "
+                  f"{self.pole_length!r})")
 
 
 def cartpole_ode(x, u, p: CartPoleParams):
@@ -311,7 +319,12 @@ class CartPoleMujoco(Plant):
         p = CartPoleParams() if params is None else params
         _setup(self, "cartpole", p)
         xml, assets = cartpole_mjcf(p)
-        self.physics = dm_mujoco.Physics.from_xml_string(xml, assets)
+        try:
+            self.physics = dm_mujoco.Physics.from_xml_string(xml, assets)
+        except ValueError as exc:  # MuJoCo's model compiler, e.g. a mass below its minimum
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+            raise OptionError(f"cartpole: MuJoCo refuses the parameters ({first}); {p}"
+                              ) from None
         self._n_sub = p.substeps
 
     @staticmethod

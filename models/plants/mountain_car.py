@@ -119,6 +119,11 @@ class MountainCarParams:
         f.real("gravity", minimum=0.0)
         f.real("start_position", "target_position")
         f.integer("episode_steps", "substeps", minimum=1)
+        for name in ("initial_std_position", "initial_std_velocity"):
+            with np.errstate(over="ignore"):
+                variance = np.float64(getattr(self, name)) ** 2
+            f.require(bool(np.isfinite(variance)), f"is too large: its square, an initial "
+                      f"variance, overflows (got {getattr(self, name)!r})", field=name)
 
 
 def mountain_car_ode(x, u, p: MountainCarParams):

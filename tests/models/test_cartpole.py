@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
 import models
 from models.plants.cartpole import CartPoleMujoco, CartPoleParams, cartpole_energy
+from tk_casadi.errors import OptionError
 
 RNG_SEED = 20160501
 
@@ -205,3 +208,24 @@ def test_non_finite_state_also_stops_the_plant():
             plant.step([1.0])
     with pytest.raises(PhysicsError, match="refusing to step"):
         plant.step([0.0])
+
+
+@pytest.mark.parametrize("name", ["cartpole", "cartpole_symbolic"])
+@pytest.mark.parametrize("field, value, message", [
+    ("initial_std", 1e300, "initial_std is too large"),
+    ("initial_std", 1e155, "initial_std is too large"),
+    ("pole_length", 1e300, "pole_mass * pole_length**2"),
+    ("pole_length", 1e155, "pole_mass * pole_length**2"),
+])
+def test_parameters_whose_derived_quantities_overflow_are_refused(name, field, value,
+                                                                  message):
+    """``initial_std**2`` and the pole's inertia ``m l^2 / 12`` raised OverflowError."""
+    with pytest.raises(OptionError, match=re.escape(message)):
+        models.load(name, **{field: value})
+
+
+@pytest.mark.parametrize("field, value", [("cart_mass", 1e-300), ("pole_length", 1e-300)])
+def test_parameters_mujoco_refuses_are_an_option_error(field, value):
+    """MuJoCo's own refusal (masses below its minimum, a zero-length pole geometry)."""
+    with pytest.raises(OptionError, match=rf"cartpole: MuJoCo refuses.*{field}"):
+        models.load("cartpole", **{field: value})

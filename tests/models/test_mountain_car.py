@@ -147,3 +147,11 @@ def test_holding_at_the_paper_target_needs_power_above_2_47(power, holds):
     else:
         # f is clipped to -1: the car rolls on down into the next valley.
         assert X[-1, 0] > 1.05
+
+
+@pytest.mark.parametrize("field", ["initial_std_position", "initial_std_velocity"])
+def test_an_initial_spread_whose_square_overflows_is_refused(field):
+    from tk_casadi.errors import OptionError
+
+    with pytest.raises(OptionError, match=f"{field} is too large"):
+        models.load("mountain_car", **{field: 1e300})
