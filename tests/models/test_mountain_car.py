@@ -182,3 +182,11 @@ def test_every_studied_power_can_hold_the_car_past_the_flag(power):
     # exp(sqrt(3 |sin 1.65|) * 10 s) ~ 3e7 over the episode, so 1e-6 bounds it
     np.testing.assert_allclose(X[:, 0], 0.55, atol=1e-6)
     assert plant.success_criterion.met(plant, X)
+
+
+@pytest.mark.parametrize("field", ["initial_std_position", "initial_std_velocity"])
+def test_an_initial_spread_whose_square_overflows_is_refused(field):
+    from tk_casadi.errors import OptionError
+
+    with pytest.raises(OptionError, match=f"{field} is too large"):
+        models.load("mountain_car", **{field: 1e300})

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -79,6 +81,22 @@ def test_functions_are_named_pure_mx_and_prefixed(bundle):
         assert all(meaning for _, meaning in f.inputs + f.outputs)
 
 
+@pytest.mark.parametrize("name, prefix", [
+    ("cart_pole_", "cart_pole"), ("cart__pole", "cart_pole"), ("_hidden", "hidden"),
+    ("9lives", "p_9lives"), ("gymnasium:Pendulum-v1", "gymnasium_Pendulum_v1"),
+    ("pendule-à-roue", "pendule_roue"), ("___", "p")])
+def test_any_plant_name_gives_valid_function_names(bundle, tmp_path, name, prefix):
+    """CasADi refuses names with consecutive underscores or without a leading letter
+    (``cart_pole_`` + ``_policy``); the prefix is a valid C identifier and Function name."""
+    b = ex.ExportBundle(dataclasses.replace(bundle.plant, name=name), bundle.model,
+                        bundle.policy, bundle.theta)
+    assert b.prefix == prefix
+    ex.export(b, tmp_path, ("casadi",))
+    loaded = ex.load(tmp_path)
+    assert sorted(loaded.functions) == sorted(f"{prefix}_{n}" for n in NAMES)
+    assert loaded.plant.name == name
+
+
 def test_functions_match_independent_references(bundle, plant):
     """Each exported Function against the loop references of tests/reference."""
     fn = {f.name.removeprefix("cartpole_symbolic_"): f.function
@@ -132,18 +150,42 @@ def test_check_pure_refuses_the_compiled_routine(bundle):
 # ---------------------------------------------------------------------- C code
 @pytest.fixture(scope="module")
 def c_program(exported):
+    """The example program built by the manifest's own build command, as shipped (-O2)."""
     if shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     manifest = json.loads((exported / "manifest.json").read_text())
     cdir = exported / manifest["c"]["build_directory"]
-    # the manifest's own build line, at -O0 to keep the suite fast (-O2 compiles the same
-    # code, in ~6 s instead of ~1 s; the export tutorial runs the line as written)
-    cmd = manifest["c"]["build"].replace("-O2", "-O0")
-    subprocess.run(cmd, shell=True, cwd=cdir, check=True, capture_output=True)
+    assert manifest["c"]["build"].startswith("gcc -O2 ")
+    subprocess.run(manifest["c"]["build"], shell=True, cwd=cdir, check=True,
+                   capture_output=True)
     return cdir / "cartpole_symbolic_example"
 
 
-def test_generated_c_agrees_with_python_to_1e10(bundle, c_program):
+def _c_tolerance(fun: ca.Function, args: list, n_sum: int) -> list[float]:
+    """Per output: how far the C build may be from CasADi's own evaluation.
+
+    ``10 x`` the rounding floor (the largest change of the output when the inputs move
+    by a relative rounding error, 2e-16, over four draws: GP variances cancel large
+    terms, so this floor reaches 1e-9 for S of the moments) plus ``n_sum eps |output|``,
+    the worst-case bound of summing ``n_sum`` terms in another order (another compiler or
+    CPU may reassociate or fuse the sums over the training points).
+    """
+    want = [np.array(w) for w in fun.call(args)]
+    floor = [0.0] * len(want)
+    for k in range(4):
+        r = np.random.default_rng(100 + k)
+        moved = [a * (1 + 2e-16 * r.standard_normal(np.shape(a))) for a in args]
+        got = [np.array(w) for w in fun.call(moved)]
+        floor = [max(f, float(np.max(np.abs(g - w)))) for f, g, w in
+                 zip(floor, got, want, strict=True)]
+    eps = np.finfo(float).eps
+    return [10 * f + n_sum * eps * float(np.max(np.abs(w)))
+            for f, w in zip(floor, want, strict=True)]
+
+
+def test_generated_c_agrees_with_casadi_to_its_rounding_floor(bundle, c_program):
+    """Every exported Function, built as the manifest says, against CasADi's evaluation
+    (on the development machine, x86-64 with GCC, they agree to the last bit)."""
     rng = np.random.default_rng(11)
     for f in ex.build_functions(bundle):
         fun = f.function
@@ -154,20 +196,39 @@ def test_generated_c_agrees_with_python_to_1e10(bundle, c_program):
                                  capture_output=True, check=True)
             lines = run.stdout.strip().splitlines()
             want = fun.call(args)
+            tol = _c_tolerance(fun, args, bundle.model.n_points)
             assert len(lines) == fun.n_out(), f.name
-            for line, w in zip(lines, want, strict=True):
+            for line, w, t in zip(lines, want, tol, strict=True):
                 got = np.array(line.split(), dtype=float)
                 np.testing.assert_allclose(got, np.array(ca.DM(w).nonzeros()), rtol=0,
-                                           atol=1e-10, err_msg=f.name)
+                                           atol=t, err_msg=f.name)
 
 
-def test_example_main_runs_the_policy_at_the_initial_state(bundle, c_program):
+def _printed(values: np.ndarray) -> float:
+    """Half a unit in the last digit of ``%.6g``: how far a printed value may be off."""
+    v = np.abs(np.asarray(values, float))
+    return 0.5 * 10.0 ** (np.floor(np.log10(np.where(v > 0, v, 1e-300))) - 5)
+
+
+def test_example_main_runs_the_policy_and_the_model_at_the_initial_state(bundle,
+                                                                         c_program):
+    """main.c prints the action and the predicted next state at the initial mean with
+    %.6g: they are CasADi's to half a unit in the last printed digit (plus the C build's
+    rounding tolerance)."""
     run = subprocess.run([str(c_program)], text=True, capture_output=True, check=True)
     lines = run.stdout.splitlines()
-    u = float(lines[1].split()[1])
-    want = rc.action_np(bundle.policy, bundle.theta,
-                        augmented_inputs(bundle.plant.spec(), bundle.plant.initial_mean))
-    assert u == pytest.approx(float(want[0, 0]), abs=1e-5)  # printed with %.6g
+    fn = {f.name.removeprefix("cartpole_symbolic_"): f.function
+          for f in ex.build_functions(bundle)}
+    x0 = bundle.plant.initial_mean
+    u = np.array(lines[1].split()[1:], dtype=float)
+    want_u = np.array(fn["policy"](x0)).ravel()
+    [tol_u] = _c_tolerance(fn["policy"], [x0], bundle.model.n_points)
+    assert np.all(np.abs(u - want_u) <= _printed(want_u) + tol_u)
+    assert lines[2].startswith("predicted next state")
+    x1 = np.array(lines[2].split()[3:], dtype=float)
+    want_x1 = np.array(fn["dynamics"](x0, want_u)[0]).ravel()
+    tol_x1 = _c_tolerance(fn["dynamics"], [x0, want_u], bundle.model.n_points)[0]
+    assert np.all(np.abs(x1 - want_x1) <= _printed(want_x1) + tol_x1)
     assert subprocess.run([str(c_program), "nope"], capture_output=True).returncode == 2
 
 
@@ -303,6 +364,57 @@ def test_edited_or_inconsistent_manifest_is_refused(exported, tmp_path):
     assert issubclass(ExportFormatError, ExportError) and issubclass(ExportError, DataError)
 
 
+def test_a_deeply_nested_manifest_is_refused_in_one_line(exported, bundle, tmp_path):
+    d = _copy(exported, tmp_path / "e")
+    (d / "manifest.json").write_text('{"format": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ExportFormatError, match="manifest.json.*nested"):
+        ex.load(d)
+    with pytest.raises(OptionError, match="holds no tk_casadi export"):
+        ex.export(bundle, d, ("casadi",))
+
+
+def _no_file(m):
+    del m["functions"]["cartpole_symbolic_policy"]["file"]
+
+
+def _list_file(m):
+    m["functions"]["cartpole_symbolic_policy"]["file"] = ["casadi", "x.casadi"]
+
+
+def _entry_not_object(m):
+    m["functions"]["cartpole_symbolic_policy"] = "policy"
+
+
+def _input_without_name(m):
+    del m["functions"]["cartpole_symbolic_policy"]["inputs"][0]["name"]
+
+
+def _files_not_strings(m):
+    m["files"]["casadi/cartpole_symbolic_policy.casadi"] = 7
+
+
+def _plant_params_list(m):
+    m["plant"]["params"] = [1, 2]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_no_file, "cartpole_symbolic_policy: no 'file'"),
+    (_list_file, "cartpole_symbolic_policy: 'file' must be a path string"),
+    (_entry_not_object, "cartpole_symbolic_policy: malformed signature"),
+    (_input_without_name, "cartpole_symbolic_policy: malformed signature"),
+    (_files_not_strings, "checksum of 'casadi/cartpole_symbolic_policy.casadi'"),
+    (_plant_params_list, "plant section"),
+])
+def test_a_malformed_manifest_entry_is_an_export_error(exported, tmp_path, edit, message):
+    """Consistent (re-sealed) manifests with malformed entries: one ExportFormatError
+    naming the manifest and the entry, never a KeyError or TypeError."""
+    d = _copy(exported, tmp_path / "e")
+    _rewrite_manifest(d, edit)
+    with pytest.raises(ExportFormatError, match=re.escape(message)) as err:
+        ex.load(d)
+    assert err.value.path == d / "manifest.json"
+
+
 def test_c_only_export_verifies_but_does_not_load(bundle, tmp_path):
     ex.export(bundle, tmp_path, ("c",))
     manifest = ex.verify(tmp_path)
@@ -324,6 +436,173 @@ def test_export_replaces_an_export_but_not_another_folder(bundle, tmp_path):
     with pytest.raises(OptionError, match="holds no tk_casadi export"):
         ex.export(bundle, other, ("c",))
     assert (other / "c" / "precious.c").is_file()
+
+
+# ------------------------------------------------- partial writes, replacing exports
+@pytest.fixture(scope="module")
+def run_file(bundle, plant, tmp_path_factory):
+    from tk_casadi.results import write_json_atomic
+
+    path = tmp_path_factory.mktemp("run") / "run.json"
+    return write_json_atomic(path, {"theta": bundle.theta.tolist(),
+                                    **ex.run_record(_log(bundle), plant)})
+
+
+_LIMITED = textwrap.dedent("""
+    import resource, signal, sys
+    # a write past the limit then fails with EFBIG instead of killing the process
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    limit = int(sys.argv[1])
+    hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    from tk_casadi.cli import main
+    sys.exit(main(sys.argv[2:]))
+""")
+
+
+def _export_limited(limit: int, *args: str) -> subprocess.CompletedProcess:
+    """``tk-casadi export ARGS`` in a process whose files may not grow beyond ``limit``."""
+    return subprocess.run([sys.executable, "-c", _LIMITED, str(limit), "export", *args],
+                          cwd=ROOT, capture_output=True, text=True)
+
+
+def _siblings(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.parent.iterdir() if p.name != folder.name)
+
+
+@pytest.mark.parametrize("limit, fmt, cut", [
+    (150 * 1024, "casadi", "casadi/cartpole_symbolic_gp_predict.casadi"),  # ulimit -f 150
+    (400 * 1024, "c", "c/cartpole_symbolic.c"),    # CasADi's code generator: no error
+])
+def test_a_file_written_in_part_fails_the_export(run_file, tmp_path, limit, fmt, cut):
+    """With a file-size limit (``ulimit -f``) the writers are cut short: the export fails
+    in one line naming the file, and writes no manifest of the cut files."""
+    out = tmp_path / "new" / "e"
+    res = _export_limited(limit, str(run_file), "--format", fmt, "--out", str(out))
+    assert res.returncode == 2, res.stdout + res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tk-casadi: error:"), res.stderr
+    assert str(out / cut) in lines[0]
+    assert not out.exists() and _siblings(out) == []
+
+
+@pytest.mark.parametrize("limit, fmt", [(150 * 1024, "casadi"), (400 * 1024, "c")])
+def test_a_failed_re_export_keeps_the_earlier_export(bundle, run_file, tmp_path, limit,
+                                                     fmt):
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi", "c"))
+    before = {p.relative_to(out).as_posix(): p.read_bytes()
+              for p in out.rglob("*") if p.is_file()}
+    res = _export_limited(limit, str(run_file), "--format", fmt, "--out", str(out))
+    assert res.returncode == 2, res.stdout + res.stderr
+    after = {p.relative_to(out).as_posix(): p.read_bytes()
+             for p in out.rglob("*") if p.is_file()}
+    assert after == before and _siblings(out) == []
+    assert ex.load(out).manifest["source"] == {"kind": "python"}
+    assert subprocess.run([sys.executable, "-m", "tk_casadi.cli", "export", str(run_file),
+                           "--format", fmt, "--out", str(out)], cwd=ROOT).returncode == 0
+    assert ex.verify(out)["source"]["kind"] == "run" and _siblings(out) == []
+
+
+@pytest.mark.parametrize("back_too", [False, True])
+def test_a_failed_rename_into_place_puts_the_earlier_export_back(bundle, tmp_path,
+                                                                 monkeypatch, back_too):
+    """Moving the new casadi/ in fails (after c/ was moved): the earlier export is put
+    back; if putting it back fails too, the message says where it is."""
+    import errno
+    import os
+
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi", "c"))
+
+    def files(folder):
+        return {p.relative_to(folder).as_posix(): p.read_bytes()
+                for p in folder.rglob("*") if p.is_file()}
+
+    before = files(out)
+    rename = os.rename
+
+    def failing(src, dst):
+        if Path(dst) == out / "casadi" and (back_too or ".export-" in str(src)):
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        rename(src, dst)
+
+    monkeypatch.setattr(os, "rename", failing)
+    with pytest.raises(ExportError) as err:
+        ex.export(bundle, out, ("casadi",))
+    monkeypatch.undo()
+    if not back_too:
+        assert "earlier export is unchanged" in str(err.value)
+        assert files(out) == before and _siblings(out) == []
+        ex.load(out)
+    else:
+        [old] = _siblings(out)
+        assert old.startswith(".e.old-") and f"casadi: they are in {tmp_path / old}" in str(
+            err.value)
+        assert {**files(out), **files(tmp_path / old)} == before
+        with pytest.raises(ExportMissingError):
+            ex.load(out)
+
+
+def test_a_symlinked_subfolder_is_refused_before_anything_is_deleted(bundle, tmp_path):
+    out = tmp_path / "e"
+    ex.export(bundle, out, ("casadi",))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "precious.c").write_text("int main(void) { return 0; }")
+    (out / "c").symlink_to(elsewhere, target_is_directory=True)
+    manifest = (out / "manifest.json").read_bytes()
+    with pytest.raises(OptionError, match="symbolic link"):
+        ex.export(bundle, out, ("c",))
+    assert (out / "manifest.json").read_bytes() == manifest
+    assert (elsewhere / "precious.c").is_file() and (out / "c").is_symlink()
+    ex.load(out)
+    assert _siblings(out) == ["elsewhere"]
+
+
+def test_re_export_keeps_other_files_and_follows_a_linked_folder(bundle, tmp_path):
+    real = tmp_path / "real"
+    ex.export(bundle, real, ("c",))
+    (real / "NOTES.txt").write_text("mine")
+    link = tmp_path / "link"
+    link.symlink_to(real, target_is_directory=True)
+    ex.export(bundle, link, ("casadi",))
+    assert link.is_symlink() and (real / "NOTES.txt").read_text() == "mine"
+    assert not (real / "c").exists() and ex.load(real).manifest["formats"] == ["casadi"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OptionError, match="not a folder"):
+        ex.export(bundle, tmp_path / "file", ("casadi",))
+
+
+def test_written_files_are_casadis_own_and_round_trip(bundle, exported, tmp_path):
+    """The .casadi files hold the very bytes ``Function.save`` writes."""
+    for f in ex.build_functions(bundle):
+        f.function.save(str(tmp_path / "x.casadi"))
+        assert ((exported / "casadi" / f"{f.name}.casadi").read_bytes()
+                == (tmp_path / "x.casadi").read_bytes())
+
+
+def test_c_completeness_check_refuses_every_truncation(bundle, exported):
+    """Every cut of the generated C source or header is refused: the check that catches
+    CasADi's code generator writing a file in part (it reports nothing)."""
+    fns = ex.build_functions(bundle)
+    cg = ca.CodeGenerator("cartpole_symbolic.c", {"with_header": True})
+    for f in fns:
+        cg.add(f.function)
+    body = cg.dump()
+    names = [f.name for f in fns]
+    source = (exported / "c" / "cartpole_symbolic.c").read_text()
+    header = (exported / "c" / "cartpole_symbolic.h").read_text()
+    assert ex._c_source_problem(source, body) is None
+    assert ex._c_header_problem(header, names) is None
+    rng = np.random.default_rng(0)
+    cuts = sorted(set(range(len(source) - 400, len(source)))
+                  | set(range(0, 400)) | set(rng.integers(0, len(source), 200).tolist()))
+    for k in cuts:
+        assert ex._c_source_problem(source[:k], body) is not None, k
+    for k in range(len(header)):
+        assert ex._c_header_problem(header[:k], names) is not None, k
 
 
 # ------------------------------------------------------------- sources of data
@@ -355,6 +634,18 @@ def test_run_file_round_trip_rebuilds_the_same_model(bundle, plant, tmp_path):
     write_json_atomic(tmp_path / "bad.json", {"theta": bundle.theta.tolist(), **bad})
     with pytest.raises(DataError, match="bad.json"):
         ex.read_run(tmp_path / "bad.json")
+
+
+def test_a_deeply_nested_run_file_is_refused_in_one_line(tmp_path, capsys):
+    from tk_casadi.cli import main
+
+    run = tmp_path / "run.json"
+    run.write_text('{"plant_info": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(DataError, match="run.json.*nested"):
+        ex.read_run(run)
+    assert main(["export", str(run), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nested" in err[0]
 
 
 def test_bundle_checks_sizes(bundle):

@@ -23,7 +23,8 @@ import os
 import time
 from pathlib import Path
 
-from tk_casadi.cli.common import check_writable, parse_params, save_output
+from tk_casadi.cli.common import check_plant_params, check_writable, parse_params, save_output
+from tk_casadi.errors import ArtifactFormatError, OptionError
 
 __all__ = ["DEMO_ALGORITHM", "add_commands", "progress_printer", "run_in_processes"]
 
@@ -82,7 +83,17 @@ def _one_source(job: dict) -> dict:
             "m": int(len(log.inputs_targets()[0])), "seconds": time.perf_counter() - t0}
 
 
+def _check_run_lengths(horizon: int | None, episode_steps: int | None) -> None:
+    """Refuse a ``--horizon`` or ``--episode-steps`` below 1 as ``learn`` does (with
+    :class:`~tk_casadi.learner.LearnerOptions`' message), before any process starts;
+    None keeps the default."""
+    from tk_casadi.learner import LearnerOptions
+
+    LearnerOptions(horizon=horizon, episode_steps=episode_steps)
+
+
 def _cmd_source(args) -> int:
+    _check_run_lengths(args.horizon, args.episode_steps)
     check_writable(Path(args.out) / "manifest.json")
     job = {"plant": args.plant, "params": parse_params(args.param, args.plant),
            "seed": args.seed,
@@ -108,12 +119,11 @@ def _one_run(job: dict) -> dict:
     source = load_source(job["source"])
     plant = models.load(job["plant"], **job["params"])
     opts = target_options(source, job["episodes"], max_iter=job.get("max_iter"))
-    if job.get("horizon") or job.get("episode_steps"):
+    given = {k: job[k] for k in ("horizon", "episode_steps") if job.get(k) is not None}
+    if given:  # None: the source run's setting
         import dataclasses
 
-        opts = dataclasses.replace(opts, horizon=job.get("horizon") or opts.horizon,
-                                   episode_steps=job.get("episode_steps")
-                                   or opts.episode_steps)
+        opts = dataclasses.replace(opts, **given)
     label = job.get("label", job["algorithm"])
     run = run_transfer(plant, source, job["algorithm"], job["episodes"], job["seed"],
                        options=opts, on_episode=progress_printer(label))
@@ -126,6 +136,7 @@ def _cmd_transfer(args) -> int:
     from tk_casadi.transfer.runner import TransferRun
 
     params = parse_params(args.param, args.plant)
+    _check_run_lengths(args.horizon, args.episode_steps)
     check_writable(args.out, args.plot)
     job = {"source": args.source, "plant": args.plant, "params": params,
            "algorithm": args.algorithm, "episodes": args.episodes, "seed": args.seed,
@@ -172,8 +183,20 @@ def _cmd_demo(args) -> int:
     check_writable(args.plot, args.out)
     src_dir = Path(args.source) if args.source else shipped_source()
     source = load_source(src_dir)
-    mass = float(source.plant_params.get("pole_mass", 0.5))
+    try:
+        source_params = check_plant_params(source.plant_name, source.plant_params)
+    except OptionError as exc:
+        raise ArtifactFormatError(src_dir / "manifest.json", f"plant parameters: {exc}"
+                                  ) from None
+    if not hasattr(source_params, "pole_mass"):
+        raise OptionError(f"the demo changes the pole mass; the source's plant "
+                          f"{source.plant_name} has none")
+    mass = source_params.pole_mass
     params = dict(source.plant_params, pole_mass=args.factor * mass)
+    try:
+        check_plant_params(source.plant_name, params)
+    except OptionError as exc:
+        raise OptionError(f"--factor {args.factor:g} gives no valid target: {exc}") from None
     episodes, max_iter, horizon, steps = args.episodes, args.max_iter, None, None
     if args.quick:
         episodes, max_iter, horizon, steps = 1, 3, 10, 10
