@@ -16,7 +16,16 @@ build the pure-MX graph instead (same numbers, slower). Failures covered:
 
 Libraries are built in a temporary folder inside the cache and renamed into place, so
 concurrent processes never see half a file. The cache key is a hash of the source, the
-flags, the CPU and the compiler. Set ``TK_CASADI_PURE_MX=1`` to disable compiled code.
+flags (with the build target), the CPU and the compiler. Set ``TK_CASADI_PURE_MX=1`` to
+disable compiled code.
+
+The build target is gcc's ``-march``, ``native`` unless ``TK_CASADI_MARCH`` names another
+(``x86-64-v2``, ``x86-64-v3``, ``armv8-a``, ...): the routines are compiled with
+``-ffast-math``, so the vector width and FMA of the target decide their rounding, and a
+generic target gives the same numbers on every CPU that runs it. A value that is not a
+target name, or one the compiler rejects, warns (:class:`~tk_casadi.errors.CompiledCodeWarning`)
+and builds for ``native``. :func:`build_description` says which build a process uses; result
+files record it (:func:`tk_casadi.results.versions`).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 import tempfile
@@ -37,20 +47,41 @@ from pathlib import Path
 import casadi as ca
 
 from tk_casadi.errors import CompiledCodeWarning
-from tk_casadi.results import file_sha256
 
-__all__ = ["FLAGS", "SAFE_FLAGS", "cache_dir", "compile_library", "disabled", "load_external"]
+__all__ = ["MARCH_VARIABLE", "build_description", "build_target", "cache_dir",
+           "compile_flags", "compile_library", "disabled", "load_external"]
 
-#: Compile flags. ``-ffast-math`` lets gcc call glibc's vectorised ``exp``; it is used for
-#: compiling only. Linking a shared library with it pulls in ``crtfastmath.o`` (gcc < 13),
-#: which switches on flush-to-zero for the *whole process* when the library loads, so the
-#: link step never sees it (tested: subnormals survive loading the library).
-FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp-simd",
-         "-fPIC")
-#: Fallback when libmvec is missing: scalar ``exp``.
-SAFE_FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fPIC")
+#: The environment variable that sets the build target (gcc's ``-march``; default native).
+MARCH_VARIABLE = "TK_CASADI_MARCH"
+_TARGET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
+_X86 = ("x86_64", "amd64", "i386", "i686")
 
 _warned: set[str] = set()
+
+
+def compile_flags(target: str, safe: bool = False) -> tuple[str, ...]:
+    """The compile flags for gcc target ``target`` (``-march=target``).
+
+    ``-ffast-math`` lets gcc call glibc's vectorised ``exp``; it is used for compiling only.
+    Linking a shared library with it pulls in ``crtfastmath.o`` (gcc < 13), which switches
+    on flush-to-zero for the *whole process* when the library loads, so the link step never
+    sees it (tested: subnormals survive loading the library). ``safe``: the fallback when
+    libmvec is missing, scalar ``exp`` and no ``-ffast-math``. ``-mprefer-vector-width=512``
+    (used where the target has AVX-512) exists on x86 only.
+    """
+    wide = ("-mprefer-vector-width=512",) if platform.machine().lower() in _X86 else ()
+    if safe:
+        return ("-O3", f"-march={target}", "-fopenmp-simd", "-fPIC")
+    return ("-O3", f"-march={target}", *wide, "-ffast-math", "-fopenmp-simd", "-fPIC")
+
+
+def _file_sha256(path: Path) -> str:
+    # tk_casadi.results.file_sha256's computation; results sits above this module
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _warn(message: str) -> None:
@@ -64,6 +95,60 @@ def _warn(message: str) -> None:
 def disabled() -> bool:
     """True when ``TK_CASADI_PURE_MX`` is set (to anything but ``0``)."""
     return os.environ.get("TK_CASADI_PURE_MX", "") not in ("", "0")
+
+
+def _warn_target(message: str) -> None:
+    if message not in _warned:
+        _warned.add(message)
+        warnings.warn(message + "; building for native instead", CompiledCodeWarning,
+                      stacklevel=4)
+
+
+@cache
+def _accepted(cc: str, target: str) -> str | None:
+    """None if ``cc`` compiles for ``-march=target``, else the compiler's complaint."""
+    try:
+        proc = subprocess.run([cc, f"-march={target}", "-x", "c", "-c", "-o", os.devnull,
+                               "-"], input="int tk_casadi_probe;\n", capture_output=True,
+                              text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return str(exc)
+    if proc.returncode == 0:
+        return None
+    lines = [ln for ln in proc.stderr.splitlines() if "error" in ln] or proc.stderr.splitlines()
+    return (lines[0].strip() if lines else f"exit status {proc.returncode}")[:300]
+
+
+def build_target() -> str:
+    """The target the routines are compiled for: ``$TK_CASADI_MARCH`` if the compiler
+    accepts it as ``-march``, else ``native`` (after a warning saying why)."""
+    value = os.environ.get(MARCH_VARIABLE, "").strip()
+    if value in ("", "native"):
+        return "native"
+    if not _TARGET_NAME.fullmatch(value):
+        _warn_target(f"{MARCH_VARIABLE}={value!r} is not a CPU target name (letters, digits "
+                     f"and '.', '_', '+', '-', as gcc's -march takes)")
+        return "native"
+    cc = _compiler()
+    if cc is None:
+        return value  # nothing is compiled: compile_library warns about the compiler
+    complaint = _accepted(cc, value)
+    if complaint is not None:
+        _warn_target(f"{MARCH_VARIABLE}={value}: {cc} rejects -march={value} ({complaint})")
+        return "native"
+    return value
+
+
+def build_description() -> str:
+    """Which build of the compiled routines this process uses: ``"pure MX"`` when
+    ``TK_CASADI_PURE_MX`` is set, else ``"-march=<target>"`` (:func:`build_target`) and
+    the compiler; ``"pure MX (no C compiler)"`` without one."""
+    if disabled():
+        return "pure MX"
+    cc = _compiler()
+    if cc is None:
+        return "pure MX (no C compiler)"
+    return f"-march={build_target()} ({Path(cc).name})"
 
 
 def cache_dir() -> Path:
@@ -110,12 +195,12 @@ def _verified(lib: Path) -> bool:
     side = lib.with_suffix(".sha256.json")
     try:
         info = json.loads(side.read_text())
-        return (lib.stat().st_size == info["size"]) and file_sha256(lib) == info["sha256"]
+        return (lib.stat().st_size == info["size"]) and _file_sha256(lib) == info["sha256"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
 
-def _build(cc: str, name: str, source: str, lib: Path) -> str | None:
+def _build(cc: str, name: str, source: str, lib: Path, target: str) -> str | None:
     """Compile into a temporary folder beside ``lib`` and rename into place; an error text
     on failure, None on success."""
     with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
@@ -125,7 +210,8 @@ def _build(cc: str, name: str, source: str, lib: Path) -> str | None:
         tmp_lib = Path(tmp) / lib.name
         link = [cc, "-shared", str(o_file), "-o", str(tmp_lib)]
         err = ""
-        for flags, libs in ((FLAGS, ["-lmvec", "-lm"]), (SAFE_FLAGS, ["-lm"])):
+        for flags, libs in ((compile_flags(target), ["-lmvec", "-lm"]),
+                            (compile_flags(target, safe=True), ["-lm"])):
             proc = subprocess.run([cc, *flags, "-c", str(c_file), "-o", str(o_file)],
                                   capture_output=True, text=True)
             if proc.returncode == 0:
@@ -136,7 +222,7 @@ def _build(cc: str, name: str, source: str, lib: Path) -> str | None:
         else:
             return f"the C compiler failed: {err.strip()[:500]}"
         side_tmp = Path(tmp) / "side.json"
-        side_tmp.write_text(json.dumps({"sha256": file_sha256(tmp_lib),
+        side_tmp.write_text(json.dumps({"sha256": _file_sha256(tmp_lib),
                                         "size": tmp_lib.stat().st_size}))
         os.replace(tmp_lib, lib)  # atomic: concurrent builders never see half a file
         os.replace(side_tmp, lib.with_suffix(".sha256.json"))
@@ -146,16 +232,18 @@ def _build(cc: str, name: str, source: str, lib: Path) -> str | None:
 def compile_library(name: str, source: str) -> str | None:
     """Compile C ``source`` into a cached, verified shared library; its path, or None.
 
-    Compiled with :data:`FLAGS` (falling back to :data:`SAFE_FLAGS` if libmvec is missing)
-    and linked without ``-ffast-math``. A cached library is used only if it matches its
-    stored SHA-256; otherwise it is rebuilt. Every failure warns with
+    Compiled with :func:`compile_flags` for :func:`build_target` (falling back to the safe
+    flags if libmvec is missing) and linked without ``-ffast-math``. A cached library is
+    used only if it matches its stored SHA-256; otherwise it is rebuilt. Every failure warns with
     :class:`~tk_casadi.errors.CompiledCodeWarning` and returns None.
     """
     cc = _compiler()
     if cc is None:
         _warn(f"no C compiler found (gcc, cc or $CC) to build {name}")
         return None
-    recipe = " ".join(FLAGS) + "|" + " ".join(SAFE_FLAGS) + "|separate-link"
+    target = build_target()
+    recipe = (" ".join(compile_flags(target)) + "|" + " ".join(compile_flags(target, True))
+              + "|separate-link")
     key = hashlib.sha256((source + recipe + _cpu_tag() + cc).encode()).hexdigest()[:16]
     out_dir = cache_dir()
     lib = out_dir / f"{name}_{key}.so"
@@ -163,7 +251,7 @@ def compile_library(name: str, source: str) -> str | None:
         return str(lib)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        err = _build(cc, name, source, lib)
+        err = _build(cc, name, source, lib, target)
     except OSError as exc:
         _warn(f"cannot build {name} in the cache folder {out_dir} ({exc}); set "
               f"TK_CASADI_CACHE to a writable folder")

@@ -7,6 +7,8 @@ that loaded once stays mapped), with its own ``TK_CASADI_CACHE``.
 from __future__ import annotations
 
 import os
+import platform
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -28,6 +30,8 @@ with warnings.catch_warnings(record=True) as caught:
         theta, np.zeros(4), 0.01 * np.eye(4))[0])
 print("WARN", [str(w.message) for w in caught if "CompiledCode" in type(w.message).__name__])
 print("SAME", abs(J - J_mx) <= 1e-9 * abs(J_mx))
+from tk_casadi.results import versions
+print("BUILD", versions()["compiled"])
 """
 
 
@@ -84,3 +88,51 @@ def test_pure_mx_switch_disables_compiled_code_without_a_warning(tmp_path, value
     proc = _run({"TK_CASADI_CACHE": str(tmp_path), "TK_CASADI_PURE_MX": value})
     assert proc.returncode == 0 and "WARN []" in proc.stdout and "SAME True" in proc.stdout
     assert _libraries(tmp_path) == []
+
+
+X86 = platform.machine().lower() in ("x86_64", "amd64")
+
+
+@pytest.fixture(scope="module")
+def native_cache(tmp_path_factory):
+    """A cache holding the native build, made once for the target tests."""
+    cache = tmp_path_factory.mktemp("native_cache")
+    proc = _run({"TK_CASADI_CACHE": str(cache)})
+    assert proc.returncode == 0 and "WARN []" in proc.stdout, proc.stderr[-2000:]
+    assert "BUILD -march=native" in proc.stdout and _libraries(cache)
+    return cache
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 build targets")
+@pytest.mark.parametrize("target", ["x86-64-v2", "x86-64-v3"])
+def test_a_generic_target_is_built_apart_and_recorded_in_results(native_cache, tmp_path,
+                                                                  target):
+    """TK_CASADI_MARCH sets gcc's -march: its libraries have their own cache key (beside
+    the native ones), and result files say which build made them."""
+    shutil.copytree(native_cache, tmp_path, dirs_exist_ok=True)
+    native_libs = set(_libraries(tmp_path))
+    generic = _run({"TK_CASADI_CACHE": str(tmp_path), "TK_CASADI_MARCH": target})
+    assert generic.returncode == 0, generic.stderr[-2000:]
+    assert "WARN []" in generic.stdout and "SAME True" in generic.stdout
+    assert f"BUILD -march={target} " in generic.stdout
+    generic_libs = set(_libraries(tmp_path)) - native_libs
+    assert len(generic_libs) == len(native_libs) > 0
+
+
+@pytest.mark.parametrize(("value", "why"), [("x86-64-v9", "rejects -march=x86-64-v9"),
+                                            ("native -O0", "is not a CPU target name"),
+                                            ("../x", "is not a CPU target name")])
+def test_a_bad_target_warns_and_builds_for_native(native_cache, tmp_path, value, why):
+    shutil.copytree(native_cache, tmp_path, dirs_exist_ok=True)
+    native_libs = _libraries(tmp_path)
+    proc = _run({"TK_CASADI_CACHE": str(tmp_path), "TK_CASADI_MARCH": value})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert why in proc.stdout and "building for native instead" in proc.stdout
+    assert "BUILD -march=native" in proc.stdout and "SAME True" in proc.stdout
+    assert _libraries(tmp_path) == native_libs  # the native ones were reused
+
+
+def test_result_files_record_the_pure_mx_build(tmp_path):
+    proc = _run({"TK_CASADI_CACHE": str(tmp_path), "TK_CASADI_PURE_MX": "1",
+                 "TK_CASADI_MARCH": "x86-64-v2"})
+    assert proc.returncode == 0 and "BUILD pure MX" in proc.stdout, proc.stderr[-2000:]
