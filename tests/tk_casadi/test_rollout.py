@@ -6,12 +6,15 @@ transitions, an RBF policy with 4 basis functions, horizons of 5-8 steps.
 Tolerances and why:
 
 * CasADi vs the independent NumPy rollout (``tests.reference.numpy_rollout``), with and without
-  the compiled pair kernel, and kernel vs pure MX: ``rtol = 1e-9``. For the covariances the
-  absolute floor is 1e-9 times the largest entry: the GP covariance is a small difference
-  of large sums (``beta^T Q beta`` and ``alpha^2 - tr(iK Q)``, with ``|beta|`` up to ~90 and
-  ``kappa(K) ~ 1e3`` here), so two evaluations that sum in a different order (or with the
-  kernel's ``-ffast-math``) differ by up to ~5e-10 absolute (measured) in entries of size
-  1e-3..7; a formula error shows up at O(1).
+  the compiled GP-moments routine, and that routine vs pure MX: within
+  :data:`~tests.reference.rounding.MULTIPLE` times the rounding floor of the reference,
+  measured here by evaluating it again with the training points reordered and every number
+  moved by an ulp (:mod:`tests.reference.rounding`). The GP covariance is a small
+  difference of large sums (``beta^T Q beta`` and ``alpha^2 - tr(iK Q)``, with ``|beta|``
+  up to ~90 and ``kappa(K) ~ 1e3`` here): the floors are ~1e-9 relative for the horizon's
+  means and variances, and the compiled routine (``-ffast-math``, CPU-dependent vector
+  width) lands within 1-3 floors of NumPy on the builds measured; a formula error shows
+  up at O(1), a relative change of 1e-6 in the model's weights at ~100 floors or more.
 * Monte-Carlo (1e5 samples): within 5 standard errors
   estimated from the samples. One step is exact moment matching only when the GP input
   ``[z, u]`` is Gaussian: no angles and a constant action. With the angle's (sin, cos) and
@@ -36,6 +39,13 @@ from hypothesis import strategies as st
 
 import models
 from tests.reference.numpy_rollout import np_expected_return, np_step
+from tests.reference.rounding import (
+    MULTIPLE,
+    assert_all_within_floor,
+    assert_within_floor,
+    floor_of,
+    floor_with_data,
+)
 from tests.tk_casadi.rollout_cases import (
     M0,
     S0,
@@ -61,15 +71,22 @@ from tk_casadi.rollout import (
     build_step_function,
 )
 
-RTOL = 1e-9
+
+def np_step_outputs(data, policy, spec, theta, m, s):
+    """NumPy's next mean and covariance and the expected reward of one step."""
+    m1, s1 = np_step(data, policy, spec, theta, m, s)
+    r1, _ = np_expected_return(data, policy, spec, theta, m, s)  # horizon 1
+    return m1, s1, r1
 
 
-def assert_close(actual, expected, rtol: float = RTOL):
-    """``rtol`` with an absolute floor of ``rtol`` times the largest entry (see module)."""
-    actual, expected = np.asarray(actual, float), np.asarray(expected, float)
-    assert actual.shape == expected.shape
-    np.testing.assert_allclose(actual, expected, rtol=rtol,
-                               atol=rtol * float(np.max(np.abs(expected))))
+def np_horizon_outputs(data, policy, spec, theta, m, s):
+    """NumPy's return, means (H, D) and variances (H, D) over the horizon."""
+    J, means = np_expected_return(data, policy, spec, theta, m, s)
+    variances, mt, st_ = [], m, s
+    for _ in range(spec.horizon):
+        mt, st_ = np_step(data, policy, spec, theta, mt, st_)
+        variances.append(np.diag(st_))
+    return J, means, np.array(variances)
 
 
 def linear_policy(theta_seed: int | None, angles=(2,)):
@@ -124,12 +141,10 @@ def test_step_matches_numpy_reference(case, which, use_kernel):
     data, policy, theta, angles = setup(case)
     spec = cartpole_spec(1, angles)
     m, s = initial_distribution(which)
-    m1, s1, r1 = step_numbers(build_step_function(data, policy, spec, use_kernel), m, s, theta)
-    m_ref, s_ref = np_step(data, policy, spec, theta, m, s)
-    r_ref, _ = np_expected_return(data, policy, spec, theta, m, s)  # horizon 1
-    assert_close(m1, m_ref)
-    assert_close(s1, s_ref)
-    assert_close(r1, r_ref)
+    got = step_numbers(build_step_function(data, policy, spec, use_kernel), m, s, theta)
+    args = (policy, spec, theta, m, s)
+    assert_all_within_floor(got, np_step_outputs(data, *args),
+                            floor_with_data(np_step_outputs, data, *args), what="m, s, r")
 
 
 @pytest.mark.parametrize("use_kernel", [True, False])
@@ -140,14 +155,11 @@ def test_return_matches_numpy_reference(which, use_kernel):
     m, s = initial_distribution(which)
     J, means, variances = build_return_function(data, policy, spec, use_kernel=use_kernel)(
         theta, m, s)
-    J_ref, means_ref = np_expected_return(data, policy, spec, theta, m, s)
-    var_ref, mt, st_ = [], m, s
-    for _ in range(spec.horizon):
-        mt, st_ = np_step(data, policy, spec, theta, mt, st_)
-        var_ref.append(np.diag(st_))
-    assert_close(float(J), J_ref)
-    assert_close(np.array(means).T, means_ref)
-    assert_close(np.array(variances).T, np.array(var_ref))
+    args = (policy, spec, theta, m, s)
+    assert_all_within_floor([float(J), np.array(means).T, np.array(variances).T],
+                            np_horizon_outputs(data, *args),
+                            floor_with_data(np_horizon_outputs, data, *args),
+                            what="J, means, variances")
 
 
 def test_kernel_graph_equals_pure_mx(kernel_available):
@@ -155,14 +167,20 @@ def test_kernel_graph_equals_pure_mx(kernel_available):
     spec = cartpole_spec(5, angles)
     m, s = initial_distribution("correlated")
     th = ca.MX.sym("theta", policy.n_params)
-    outs = []
+    mm, ss = ca.MX.sym("m", STATE_DIM), ca.MX.sym("s", STATE_DIM, STATE_DIM)
+    fns = []
     for use_kernel in (True, False):
         R = build_return_function(data, policy, spec, use_kernel=use_kernel)
-        J, _, variances = R(th, m, s)
-        fn = ca.Function("f", [th], [J, variances, ca.gradient(J, th)])
-        outs.append([np.array(v) for v in fn(theta)])
-    for with_kernel, pure in zip(*outs, strict=True):
-        assert_close(with_kernel, pure)
+        J, _, variances = R(th, mm, ss)
+        fns.append(ca.Function("f", [th, mm, ss], [J, variances, ca.gradient(J, th)]))
+
+    def outputs(fn, *args):
+        return [np.array(v) for v in fn(*args)]
+
+    with_kernel, pure = (outputs(fn, theta, m, s) for fn in fns)
+    # the pure-MX graph's own floor: its inputs moved by an ulp
+    assert_all_within_floor(with_kernel, pure, floor_of(outputs, fns[1], theta, m, s),
+                            what="J, variances, gradient")
 
 
 def test_step_function_interface():
@@ -263,8 +281,11 @@ def test_expected_rewards_and_return_match_monte_carlo():
     for _ in range(H):
         m, s, r = step_numbers(step, m, s, theta)
         r_pred.append(r)
-    J = float(build_return_function(data, policy, spec)(theta, M0, s0)[0])
-    np.testing.assert_allclose(J, sum(r_pred), rtol=1e-12)
+    J_fn = build_return_function(data, policy, spec)
+    J = float(J_fn(theta, M0, s0)[0])
+    # step by step or in one graph: the same sums, rounded alike up to the return's floor
+    assert_within_floor(J, sum(r_pred), floor_of(lambda *a: float(J_fn(*a)[0]), theta, M0,
+                                                 s0)[0], what="J vs the sum of E[r_t]")
 
     def reward(X):
         dz = augment_angles(X, spec.angle_indices) - spec.reward_target
@@ -325,11 +346,13 @@ def test_predicted_covariances_stay_symmetric_psd(psd_step, seed, std, target_sc
     theta = rbf_theta(policy, seed, target_scale=target_scale)
     m, s = M0, std**2 * np.eye(STATE_DIM)
     for t in range(8):
+        # rounding in s moves its eigenvalues by at most ||dS||_2 <= D max |dS_ij| (Weyl)
+        floor = floor_of(lambda *a: step_numbers(step, *a)[1], m, s, theta)[0]
         m, s, r = step_numbers(step, m, s, theta)
         assert np.all(np.isfinite(m)) and np.all(np.isfinite(s)), t
         np.testing.assert_array_equal(s, s.T)
         lam = np.linalg.eigvalsh(s)
-        assert lam.min() >= -1e-10 * max(lam.max(), 1.0), (t, lam)
+        assert lam.min() >= -MULTIPLE * STATE_DIM * floor, (t, lam, floor)
         assert 0.0 <= r <= 1.0
 
 

@@ -6,10 +6,13 @@ cart to x = 0.5; the start is PILCO's initialisation (pseudo-targets 0.1 N(0, 1)
 predicted return is ~0.4 out of 5.
 
 Returns reported by the search are compared with the independent NumPy rollout
-(``tests.reference.numpy_rollout``) at ``rtol = 1e-9`` (see ``test_rollout``: both evaluate the
-same closed forms; rounding in the GP covariance is ~1e-10). IPOPT's runs are
-deterministic, so the improvement margins below are properties of this fixed problem,
-with a wide margin (20 iterations reach ~2.1; the test asks for 1.0).
+(``tests.reference.numpy_rollout``) within :data:`~tests.reference.rounding.MULTIPLE`
+times its rounding floor, measured here (the training points reordered, every number
+moved by an ulp; :mod:`tests.reference.rounding`, as in ``test_rollout``); the shared
+sweep's value and gradient against CasADi's AD within that multiple of the AD Function's
+own floor (its inputs moved by an ulp). IPOPT's runs are deterministic on one machine and
+build, so the improvement margins below are properties of this fixed problem, with a wide
+margin (20 iterations reach ~2.1; the test asks for 1.0).
 """
 
 from __future__ import annotations
@@ -21,6 +24,12 @@ import numpy as np
 import pytest
 
 from tests.reference.numpy_rollout import np_expected_return
+from tests.reference.rounding import (
+    assert_all_within_floor,
+    assert_within_floor,
+    floor_of,
+    floor_with_data,
+)
 from tests.tk_casadi.rollout_cases import (
     M0,
     S0,
@@ -66,13 +75,23 @@ def reference_return(problem, theta, m0=M0, s0=S0) -> float:
     return float(np_expected_return(data, policy, spec, theta, m0, s0)[0])
 
 
+def assert_reference_return(value, problem, theta, m0=M0, s0=S0, what="return"):
+    """``value`` is NumPy's return at ``theta`` up to the multiple of its rounding floor."""
+    data, policy, spec, _ = problem
+
+    def J(d, th, m, s):
+        return float(np_expected_return(d, policy, spec, th, m, s)[0])
+
+    floor = floor_with_data(J, data, theta, m0, s0)[0]
+    assert_within_floor(value, J(data, theta, m0, s0), floor, what=what)
+
+
 # ------------------------------------------------------------------- improvement
 def test_search_improves_the_predicted_return(first_result, problem):
     res = first_result
     theta0 = problem[3]
-    np.testing.assert_allclose(res.initial_return, reference_return(problem, theta0), rtol=1e-9)
-    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
-                               rtol=1e-9)
+    assert_reference_return(res.initial_return, problem, theta0)
+    assert_reference_return(res.expected_return, problem, res.theta)
     assert res.expected_return > res.initial_return + 1.0
     assert res.expected_return <= HORIZON  # rewards are in [0, 1]
     assert res.iterations >= 1 and res.wall_time > 0 and len(res.statuses) == 1
@@ -87,14 +106,13 @@ def test_expected_return_method_matches_numpy(search, problem, first_result):
     """The initial distribution is an NLP parameter: another one needs no rebuild."""
     s0 = 0.2**2 * np.eye(STATE_DIM)
     m0 = np.array([0.1, 0.0, -0.1, 0.2])
-    np.testing.assert_allclose(search.expected_return(first_result.theta, m0, s0),
-                               reference_return(problem, first_result.theta, m0, s0),
-                               rtol=1e-9)
+    assert_reference_return(search.expected_return(first_result.theta, m0, s0), problem,
+                            first_result.theta, m0, s0)
 
 
-def test_warm_start_from_the_result_does_not_get_worse(search, first_result):
+def test_warm_start_from_the_result_does_not_get_worse(search, problem, first_result):
     again = solve_quietly(search, first_result.theta)
-    np.testing.assert_allclose(again.initial_return, first_result.expected_return, rtol=1e-12)
+    assert_reference_return(again.initial_return, problem, first_result.theta)
     assert again.expected_return >= first_result.expected_return
 
 
@@ -103,12 +121,10 @@ def test_other_initial_distribution_same_nlp(search, problem):
     the start for that distribution."""
     m0 = np.array([-0.2, 0.0, 0.0, 0.0])
     res = solve_quietly(search, problem[3], m0=m0)
-    # 1e-8: from this start the return is small (0.07) and CasADi and NumPy differ by
-    # ~1e-10 absolute (2e-9 relative), the rounding level of the covariance sums
-    np.testing.assert_allclose(res.initial_return, reference_return(problem, problem[3], m0),
-                               rtol=1e-8)
-    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta, m0),
-                               rtol=1e-8)
+    # from this start the return is small (0.07): CasADi and NumPy differ by ~1e-10
+    # absolute (2e-9 relative), the rounding level of the covariance sums
+    assert_reference_return(res.initial_return, problem, problem[3], m0)
+    assert_reference_return(res.expected_return, problem, res.theta, m0)
     assert res.expected_return > res.initial_return
 
 
@@ -125,12 +141,10 @@ def test_tiny_budget_warns_and_keeps_the_best_iterate(problem, options):
     assert res.status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert res.statuses and not any(s == "Solve_Succeeded" for s in res.statuses)
     assert res.expected_return >= res.initial_return
-    # 1e-8, as above: after one step the return (0.66) and NumPy's differ by ~1e-9
-    # absolute, which rounding-level changes elsewhere move (1.5e-9 and 1.7e-9 relative
-    # measured after a reordered sum and after the GP-fit changes); a wrong iterate
-    # would differ by orders of magnitude more
-    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
-                               rtol=1e-8)
+    # after one step the return (0.66) and NumPy's differ by ~1e-9 absolute, which
+    # rounding-level changes elsewhere move; a wrong iterate would differ by orders of
+    # magnitude more than the floor
+    assert_reference_return(res.expected_return, problem, res.theta)
 
 
 # ---------------------------------------------------------------------- restarts
@@ -150,8 +164,7 @@ def test_restarts_keep_the_best_solve(problem):
     res = solve_quietly(search, theta0, rng=np.random.default_rng(0))
     assert len(res.statuses) == 3
     assert res.expected_return >= single.expected_return
-    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
-                               rtol=1e-9)
+    assert_reference_return(res.expected_return, problem, res.theta)
 
 
 # ------------------------------------------------------ random starts and workers
@@ -196,8 +209,7 @@ def test_multistart_keeps_the_best_of_the_single_solves(problem, multistart):
     assert len(set(returns)) > 1  # the starts lead to different points
     res = multistart[2]
     assert res.expected_return == max(returns)
-    np.testing.assert_allclose(res.expected_return, reference_return(problem, res.theta),
-                               rtol=1e-9)
+    assert_reference_return(res.expected_return, problem, res.theta)
 
 
 def test_random_start_margin_keeps_the_warm_start_result(problem, multistart):
@@ -283,12 +295,17 @@ def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search)
     J = search._objective(th, pp)
     ad = ca.Function("ad", [th, pp], [-J, ca.gradient(-J, th), ca.gradient(-J, pp)])
     f_ad, gx_ad, gp_ad = (np.array(v, dtype=float).ravel() for v in ad(theta0, p))
+
+
+    def ad_outputs(x, q):
+        return [np.array(v, dtype=float).ravel() for v in ad(x, q)]
+
+    floors = floor_of(ad_outputs, theta0, p)  # rounding only: AD's own floor
     nv, nvg = sweep.n_value, sweep.n_value_grad
-    assert sweep.value(theta0, p) == pytest.approx(f_ad[0], rel=1e-9)  # rounding only
+    assert_within_floor(sweep.value(theta0, p), f_ad[0], floors[0], what="value")
     gx, gp = sweep.gradients(theta0, p)
     assert (sweep.n_value, sweep.n_value_grad) == (nv, nvg + 1)  # one sweep for both
-    np.testing.assert_allclose(gx, gx_ad, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(gp, gp_ad, rtol=1e-9, atol=1e-12)
+    assert_all_within_floor([gx, gp], [gx_ad, gp_ad], floors[1:], what="gradients")
     # central differences of the plain return; the return's own rounding noise (~1e-10
     # here, and the Callback's two Functions differ by as much) rules out steps below 1e-4
     eps = 1e-4
@@ -302,8 +319,8 @@ def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search)
     f_cb = ca.Function("cb", [th, pp], [sweep(th, pp), ca.gradient(sweep(th, pp), th)])
     x1 = theta0 + 0.01
     v1, g1 = f_cb(x1, p)
-    np.testing.assert_allclose(np.array(g1).ravel(), np.array(
-        ad(x1, p)[1]).ravel(), rtol=1e-9, atol=1e-12)
+    assert_within_floor(np.array(g1).ravel(), ad_outputs(x1, p)[1],
+                        floor_of(ad_outputs, x1, p)[1], what="gradient through CasADi")
     # a value whose gradient is never asked for (a rejected trial point) ...
     sweep.value(x1 + 0.02, p)
     before = (sweep.n_value, sweep.n_value_grad)
@@ -313,17 +330,31 @@ def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search)
     assert sweep.n_value_grad == before[1] + 1
 
 
-def test_shared_sweep_solves_as_casadis_own_gradient(problem, first_result):
-    """The same solve without the shared sweep (CasADi's gradient Function) ends at the
-    same point: the two evaluate the same closed forms and differ by rounding only."""
+def test_shared_sweep_solves_as_casadis_own_gradient(problem, search, first_result):
+    """The same solve without the shared sweep (CasADi's gradient Function) follows the
+    same path: the two evaluate the same closed forms and differ by rounding only.
+
+    IPOPT amplifies rounding along the way: from a start moved by an ulp the returns of
+    the iterates drift from ~1e-10 (first iterates) to ~1e-6 (iteration 19) and ~2e-3
+    (iteration 20), and the end point by up to 0.4 in theta. So the floor is measured
+    per iterate, as the spread of the shared-sweep solve over starts moved by an ulp, and
+    the plain solve's returns must stay within the multiple of it, iterate by iterate
+    (the end point's theta is not compared: its floor allows anything)."""
     data, policy, spec, theta0 = problem
     plain = PolicySearch(data, policy, spec,
                          SearchOptions(max_iter=MAX_ITER, value_with_gradient=False))
     assert plain._sweep is None
     res = solve_quietly(plain, theta0)
     assert res.iterations == first_result.iterations
-    np.testing.assert_allclose(res.expected_return, first_result.expected_return, rtol=1e-8)
-    np.testing.assert_allclose(res.theta, first_result.theta, rtol=1e-6, atol=1e-8)
+
+    def returns_of_the_iterates(theta_start):
+        return list(solve_quietly(search, theta_start).trace[0])
+
+    floors = floor_of(returns_of_the_iterates, theta0)
+    assert len(res.trace[0]) == len(floors) > 10
+    assert_all_within_floor(list(res.trace[0]), list(first_result.trace[0]), floors,
+                            what="returns of the iterates")
+    assert res.expected_return == max(res.trace[0])
 
 
 def test_ipopt_options_override(problem):
