@@ -7,9 +7,14 @@ derivatives against central differences of that reference; the whole moment matc
 (:func:`tk_casadi.moments.gp_moments_graph`). Sizes include n below, at and off a multiple
 of the 8-row padding and the 4-column blocks, and D, E from 1 up to the cart-pole's 6 and 4.
 
-Tolerances: the routine sums in another order than NumPy, so values agree to ~1e-14
-relative here (1e-12 asserted); central differences with h = 1e-6 carry ~1e-10 of
-truncation and rounding error relative to the largest gradient entry (1e-7 asserted).
+Tolerances: the routine sums in another order than NumPy (with ``-ffast-math`` and the
+vector width of its build target), so values are compared within
+:data:`~tests.reference.rounding.MULTIPLE` times the rounding floor of the reference,
+measured by re-evaluating it with every input moved by an ulp
+(:mod:`tests.reference.rounding`); the routine against pure MX, and its forward against
+its reverse derivatives, within that multiple of the pure-MX (or reverse) Function's own
+floor. Central differences with h = 1e-6 carry ~1e-10 of truncation and rounding error
+relative to the largest gradient entry (1e-7 asserted).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from tests.reference.rounding import assert_all_within_floor, assert_within_floor, floor_of
 from tk_casadi.errors import DataError
 from tk_casadi.fused_moments import compiled_gp_moments, fused_gp_moments, pair_index
 from tk_casadi.gp import posterior
@@ -131,10 +137,10 @@ def test_values_match_numpy_loops(n, D, E, symmetric_diagonal, model_uncertainty
     syms = [ca.MX.sym(f"x{i}", *(a.shape if a.ndim == 2 else (a.size, 1)))
             for i, a in enumerate(routine_args(small))]
     value_only = ca.Function("v", syms, f(*syms)[:3])
+    floors = floor_of(reference, X, beta, iK, *small, model_uncertainty=model_uncertainty)
     for outs in (f(*routine_args(small))[:3], value_only(*routine_args(small))):
-        for got, want in zip(outs, ref, strict=True):
-            got = np.array(got).reshape(want.shape)
-            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+        got = [np.array(g).reshape(w.shape) for g, w in zip(outs, ref, strict=True)]
+        assert_all_within_floor(got, ref, floors, what="Msum, Vsum, S")
 
 
 @pytest.mark.parametrize("symmetric_diagonal", [True, False])
@@ -163,9 +169,15 @@ def test_reverse_and_forward_derivatives_match_central_differences(n, D, E,
     h = 1e-6
     fd = np.array([(L_ref(x0 + h * e) - L_ref(x0 - h * e)) / (2 * h) for e in np.eye(x0.size)])
     grad = np.array(grad).ravel()
-    assert float(Lv) == pytest.approx(L_ref(x0), rel=1e-12)
+    assert_within_floor(float(Lv), L_ref(x0), floor_of(L_ref, x0)[0], what="L")
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7 * np.abs(fd).max())
-    assert float(jv) == pytest.approx(float(grad @ direction), rel=1e-10)
+
+    def reverse_along(*args):  # the reverse-mode directional derivative
+        return float(np.array(F(*args)[1]).ravel() @ direction)
+
+    assert_within_floor(float(jv), float(grad @ direction),
+                        floor_of(reverse_along, *routine_args(small))[0],
+                        what="forward vs reverse derivative")
 
 
 @pytest.mark.parametrize("model_uncertainty", [True, False])
@@ -178,23 +190,28 @@ def test_fused_moments_equal_pure_mx_with_derivatives(n, D, E, model_uncertainty
                    np.log(0.1) * np.ones((1, E))])
     post = posterior(X, Y, H)
     m, s = ca.MX.sym("m", D), ca.MX.sym("s", D, D)
-    fused = fused_gp_moments(X, post.beta, post.iK, H, m, s, model_uncertainty)
-    pure = gp_moments_graph(ca.DM(X), ca.DM(post.beta), [ca.DM(k) for k in post.iK],
-                            ca.DM(H), m, s, model_uncertainty)
-    weights = [ca.DM(rng.normal(size=o.shape)) for o in pure]
     ms = ca.vertcat(m, ca.vec(s))
+    weights = [rng.normal(size=shape) for shape in ((E, 1), (E, E), (D, E))]
     direction = ca.DM(rng.normal(size=ms.shape[0]))
 
     def derived(outs):
-        L = sum(ca.dot(w, o) for w, o in zip(weights, outs, strict=True))
+        L = sum(ca.dot(ca.DM(w), o) for w, o in zip(weights, outs, strict=True))
         return [*outs, ca.gradient(L, ms), ca.jtimes(L, ms, direction)]
 
-    F = ca.Function("F", [m, s], derived(fused) + derived(pure))
+    def pure_outputs(X, beta, iK, H, m0, s0):
+        pure = gp_moments_graph(ca.DM(X), ca.DM(beta), [ca.DM(k) for k in iK], ca.DM(H),
+                                m, s, model_uncertainty)
+        return [np.array(v) for v in ca.Function("F", [m, s], derived(pure))(m0, s0)]
+
+    F_fused = ca.Function("F", [m, s], derived(
+        fused_gp_moments(X, post.beta, post.iK, H, m, s, model_uncertainty)))
     A = rng.normal(size=(D, D))
-    vals = [np.array(v) for v in F(0.3 * rng.normal(size=D), 0.1 * A @ A.T + 0.01 * np.eye(D))]
-    half = len(vals) // 2
-    for got, want in zip(vals[:half], vals[half:], strict=True):
-        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    m0, s0 = 0.3 * rng.normal(size=D), 0.1 * A @ A.T + 0.01 * np.eye(D)
+    args = (X, post.beta, post.iK, H, m0, s0)
+    # the pure-MX graph's floor: its data and its inputs moved by an ulp
+    assert_all_within_floor([np.array(v) for v in F_fused(m0, s0)], pure_outputs(*args),
+                            floor_of(pure_outputs, *args),
+                            what="M, S, V, gradient, directional derivative")
 
 
 def test_second_derivatives_and_bad_data_raise():
@@ -226,13 +243,15 @@ def test_routine_owns_a_copy_of_its_data():
     f2 = compiled_gp_moments(X + 1.0, -beta, 2 * iK)  # same sizes: a second, separate copy
     ref1 = reference(X, beta, iK, *small)
     ref2 = reference(X + 1.0, -beta, 2 * iK, *small)
+    floors1 = floor_of(reference, X, beta, iK, *small)
+    floors2 = floor_of(reference, X + 1.0, -beta, 2 * iK, *small)
     X[:] = 0.0  # neither the arrays' contents nor their lifetime matter any more
     del X, beta, iK
     gc.collect()
-    for f, ref in ((f1, ref1), (f2, ref2)):
-        got = [np.array(o) for o in f(*routine_args(small))[:3]]
-        for g, r in zip(got, ref, strict=True):
-            np.testing.assert_allclose(g.reshape(r.shape), r, rtol=1e-12)
+    for f, ref, floors in ((f1, ref1, floors1), (f2, ref2, floors2)):
+        got = [np.array(o).reshape(r.shape) for o, r in
+               zip(f(*routine_args(small))[:3], ref, strict=True)]
+        assert_all_within_floor(got, ref, floors, what="Msum, Vsum, S")
 
 
 def test_loading_the_routine_keeps_subnormal_floats():

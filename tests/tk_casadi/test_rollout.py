@@ -167,19 +167,17 @@ def test_kernel_graph_equals_pure_mx(kernel_available):
     spec = cartpole_spec(5, angles)
     m, s = initial_distribution("correlated")
     th = ca.MX.sym("theta", policy.n_params)
-    mm, ss = ca.MX.sym("m", STATE_DIM), ca.MX.sym("s", STATE_DIM, STATE_DIM)
-    fns = []
-    for use_kernel in (True, False):
-        R = build_return_function(data, policy, spec, use_kernel=use_kernel)
-        J, _, variances = R(th, mm, ss)
-        fns.append(ca.Function("f", [th, mm, ss], [J, variances, ca.gradient(J, th)]))
 
-    def outputs(fn, *args):
-        return [np.array(v) for v in fn(*args)]
+    def outputs(data, theta, m, s, use_kernel=False):
+        J, _, variances = build_return_function(data, policy, spec, use_kernel=use_kernel)(
+            th, m, s)
+        fn = ca.Function("f", [th], [J, variances, ca.gradient(J, th)])
+        return [np.array(v) for v in fn(theta)]
 
-    with_kernel, pure = (outputs(fn, theta, m, s) for fn in fns)
-    # the pure-MX graph's own floor: its inputs moved by an ulp
-    assert_all_within_floor(with_kernel, pure, floor_of(outputs, fns[1], theta, m, s),
+    # the pure-MX graph's own floor: its data and inputs moved by an ulp, points reordered
+    assert_all_within_floor(outputs(data, theta, m, s, use_kernel=True),
+                            outputs(data, theta, m, s),
+                            floor_with_data(outputs, data, theta, m, s),
                             what="J, variances, gradient")
 
 
