@@ -1,4 +1,9 @@
-"""The compiled pair kernel: same numbers and derivatives as pure MX, no side effects."""
+"""The compiled pair kernel: same numbers and derivatives as pure MX, no side effects.
+
+Tolerances: :data:`~tests.reference.rounding.MULTIPLE` times the rounding floor of the
+reference (NumPy for the value, the pure-MX graph for the derivatives), measured by
+evaluating it again with every input moved by an ulp (:mod:`tests.reference.rounding`).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from tests.reference.rounding import assert_within_floor, floor_of
 from tk_casadi.pairsum import pair_sum, pair_sum_mx
 
 KERNEL = pair_sum(37, 3)
@@ -28,12 +34,15 @@ def case():
 
 def test_value_matches_numpy_and_pure_mx(case):
     syms, vals = case
-    A, B, u, w, W = vals
-    ref = np.sum(W * np.exp(u[:, None] + w[None, :] + A @ B.T))
+
+    def reference(A, B, u, w, W):
+        return np.sum(W * np.exp(u[:, None] + w[None, :] + A @ B.T))
+
     f = ca.Function("f", syms, [KERNEL(*syms), pair_sum_mx(*syms)])
     fast, mx = (float(x) for x in f(*vals))
-    assert fast == pytest.approx(ref, rel=1e-12)
-    assert mx == pytest.approx(ref, rel=1e-12)
+    floor = floor_of(reference, *vals)[0]
+    assert_within_floor(fast, reference(*vals), floor, what="compiled")
+    assert_within_floor(mx, reference(*vals), floor, what="pure MX")
 
 
 def test_reverse_and_forward_derivatives_match_pure_mx(case):
@@ -42,12 +51,14 @@ def test_reverse_and_forward_derivatives_match_pure_mx(case):
     grads = ca.Function("g", syms, [ca.vertcat(*[ca.vec(ca.gradient(e, s)) for s in syms])
                                     for e in (fast, mx)])
     g_fast, g_mx = (np.array(x) for x in grads(*vals))
-    np.testing.assert_allclose(g_fast, g_mx, rtol=1e-11, atol=1e-12 * np.abs(g_mx).max())
+    floor = floor_of(lambda *v: np.array(grads(*v)[1]), *vals)[0]
+    assert_within_floor(g_fast, g_mx, floor, what="gradient")
     x = ca.vertcat(*[ca.vec(s) for s in syms])
     seed = np.random.default_rng(0).normal(size=x.shape[0])
     jv = ca.Function("jv", syms, [ca.jtimes(e, x, ca.DM(seed)) for e in (fast, mx)])
     a, b = (float(v) for v in jv(*vals))
-    assert a == pytest.approx(b, rel=1e-11)
+    assert_within_floor(a, b, floor_of(lambda *v: float(jv(*v)[1]), *vals)[0],
+                        what="forward derivative")
 
 
 def test_loading_the_kernel_keeps_subnormal_floats():
