@@ -2,16 +2,19 @@
 
 Checked three ways (as GPflow's uncertain-conditional tests do) plus properties:
 
-* against the slow loop-based NumPy references in :mod:`tests.tk_casadi.reference`, which
-  follow MATLAB PILCO's ``gp0``/``gp2``/``gSat``/``gTrig``/``lossSat`` literally:
-  ``rtol = 1e-8`` with an absolute floor of ``1e-10`` times the largest entry (both sides are
-  double precision evaluations of the same closed forms; the observed agreement is ~1e-14,
-  so 1e-8 leaves room for the conditioning of ``K + sigma^2 I`` without hiding any formula
-  error, which shows up at O(1));
+* against the slow loop-based NumPy references in :mod:`tests.reference.pilco_moments`,
+  which follow MATLAB PILCO's ``gp0``/``gp2``/``gSat``/``gTrig``/``lossSat`` literally:
+  within :data:`~tests.reference.rounding.MULTIPLE` times the reference's rounding floor,
+  measured by evaluating it again with every input moved by an ulp
+  (:mod:`tests.reference.rounding`; it carries the conditioning of ``K + sigma^2 I``).
+  Comparisons between two evaluations of the library (numbers, SX, MX, a saved Function,
+  zero input variance against the plain prediction) use the same rule, with the floor of
+  the side named in each test; a formula error shows up at O(1);
 * against Monte-Carlo with 2e5 samples, to within 5 standard errors estimated from the
   samples themselves;
 * at zero input variance, against the deterministic prediction computed with NumPy here;
-* covariances symmetric positive semi-definite (hypothesis);
+* covariances symmetric positive semi-definite (hypothesis): asymmetry within the multiple
+  of the floor, eigenvalues above minus that multiple of ``D`` floors (Weyl's bound);
 * CasADi Jacobians against central finite differences; numbers == SX == MX; save/load.
 """
 
@@ -30,6 +33,12 @@ from tests.reference.pilco_moments import (
     squash_moments_ref,
     trig_moments_ref,
 )
+from tests.reference.rounding import (
+    MULTIPLE,
+    assert_all_within_floor,
+    assert_within_floor,
+    floor_of,
+)
 from tk_casadi.errors import DataError
 from tk_casadi.moments import (
     GP2_JITTER,
@@ -39,7 +48,6 @@ from tk_casadi.moments import (
     trig_moments,
 )
 
-RTOL_REF = 1e-8
 MC_SAMPLES = 200_000
 MC_NSE = 5.0
 
@@ -66,11 +74,15 @@ def gp_case(seed: int, n: int, D: int, E: int):
     return X, Y, H, m, s
 
 
-def assert_close_ref(actual, expected, rtol: float = RTOL_REF):
-    actual, expected = np.asarray(actual, float), np.asarray(expected, float)
-    assert actual.shape == expected.shape
-    scale = max(float(np.max(np.abs(expected), initial=0.0)), 1e-300)
-    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=1e-10 * scale)
+def assert_matches(got, reference, *args, **kwargs):
+    """The outputs ``got`` equal ``reference(*args, **kwargs)`` within the multiple of the
+    reference's rounding floor."""
+    want = reference(*args, **kwargs)
+    want = want if isinstance(want, (tuple, list)) else (want,)
+    got = got if isinstance(got, (tuple, list)) else (got,)
+    assert [np.shape(g) for g in got] == [np.shape(w) for w in want]
+    assert_all_within_floor(got, want, floor_of(reference, *args, **kwargs),
+                            what=getattr(reference, "__name__", "reference"))
 
 
 def assert_mc(predicted, per_sample: np.ndarray, what: str):
@@ -123,10 +135,8 @@ GP_SIZES = [(10, 1, 1), (15, 3, 2), (12, 2, 3), (8, 4, 1), (20, 1, 2)]
 def test_gp_moments_match_reference(seed, n, D, E, model_uncertainty):
     X, Y, H, m, s = gp_case(seed, n, D, E)
     got = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
-    want = gp_moments_ref(X, Y, H, m, s, model_uncertainty=model_uncertainty)
     assert [g.shape for g in got] == [(E,), (E, E), (D, E)]
-    for g, w in zip(got, want, strict=True):
-        assert_close_ref(g, w)
+    assert_matches(got, gp_moments_ref, X, Y, H, m, s, model_uncertainty=model_uncertainty)
 
 
 @pytest.mark.parametrize("F,u_max", [(1, 2.5), (2, 1.0), (3, np.array([1.0, 4.0, 0.3]))])
@@ -136,10 +146,8 @@ def test_squash_moments_match_reference(seed, F, u_max):
     m = rng.normal(size=F)
     v = random_cov(rng, F, scale=0.5)
     got = squash_moments(m, v, u_max)
-    want = squash_moments_ref(m, v, u_max)
     assert [g.shape for g in got] == [(F,), (F, F), (F, F)]
-    for g, w in zip(got, want, strict=True):
-        assert_close_ref(g, w)
+    assert_matches(got, squash_moments_ref, m, v, u_max)
 
 
 TRIG_CASES = [(1, [0]), (3, [0, 2]), (4, [1, 2, 3]), (3, [2, 0]), (5, [4])]
@@ -152,11 +160,9 @@ def test_trig_moments_match_reference(seed, D, angles):
     m = 2.0 * rng.normal(size=D)
     v = random_cov(rng, D, scale=0.5)
     got = trig_moments(m, v, angles)
-    want = trig_moments_ref(m, v, angles)
     A = len(angles)
     assert [g.shape for g in got] == [(2 * A,), (2 * A, 2 * A), (D, 2 * A)]
-    for g, w in zip(got, want, strict=True):
-        assert_close_ref(g, w)
+    assert_matches(got, trig_moments_ref, m, v, angles)
 
 
 @pytest.mark.parametrize("D", [1, 2, 4])
@@ -169,18 +175,16 @@ def test_saturating_cost_moments_match_reference(seed, D):
     B = rng.normal(size=(D, D))
     W = B @ B.T / D + 0.5 * np.eye(D)
     L, S = saturating_cost_moments(m, s, z, W)
-    L_ref, S_ref = saturating_cost_moments_ref(m, s, z, W)
     assert isinstance(L, float) and isinstance(S, float)
-    assert_close_ref(L, L_ref)
-    assert_close_ref(S, S_ref)
+    assert_matches((L, S), saturating_cost_moments_ref, m, s, z, W)
 
 
 def test_saturating_cost_variance_clamped_like_lossSat():
     # at the target with no spread the variance is exactly 0 (lossSat's 1e-12 clamp)
     D = 2
-    L, S = saturating_cost_moments(np.ones(D), 1e-9 * np.eye(D), np.ones(D), np.eye(D))
-    assert (L, S) == pytest.approx(saturating_cost_moments_ref(
-        np.ones(D), 1e-9 * np.eye(D), np.ones(D), np.eye(D)), rel=1e-8, abs=1e-14)
+    args = (np.ones(D), 1e-9 * np.eye(D), np.ones(D), np.eye(D))
+    L, S = saturating_cost_moments(*args)
+    assert_matches((L, S), saturating_cost_moments_ref, *args)
     assert S == 0.0
 
 
@@ -269,64 +273,86 @@ def test_saturating_cost_monte_carlo(D):
 
 
 # --------------------------------------------------------------- zero input variance
+def assert_agree(library, reference, *args, what: str = ""):
+    """``library(*args)`` equals ``reference(*args)`` output by output, within the multiple
+    of the larger of the two rounding floors (two different computations)."""
+    got, want = library(*args), reference(*args)
+    floors = [max(a, b) for a, b in zip(floor_of(library, *args), floor_of(reference, *args),
+                                        strict=True)]
+    assert_all_within_floor(list(got), list(want), floors, what=what)
+
+
 @pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
 @pytest.mark.parametrize("n,D,E", [(10, 1, 1), (15, 3, 2)])
 def test_gp_zero_input_variance_is_plain_prediction(n, D, E, model_uncertainty):
     X, Y, H, m, _ = gp_case(3, n, D, E)
-    M, S, V = gp_moments(X, Y, H, m, np.zeros((D, D)), model_uncertainty=model_uncertainty)
-    mean, var = mean_function(X, Y, H, m[None, :])
-    np.testing.assert_allclose(M, mean[0], rtol=1e-10, atol=1e-12)
-    expected_S = np.diag(var[0]) if model_uncertainty else GP2_JITTER * np.eye(E)
-    np.testing.assert_allclose(S, expected_S, rtol=1e-8, atol=1e-12)
-    # V = inv(s) cov[x, f] -> E[grad f] (Stein), the gradient of the mean function at m
-    grad = np.empty((D, E))
-    for a in range(E):
-        il2 = np.exp(-2 * H[:D, a])
-        k = np.exp(2 * H[D, a] - 0.5 * (((X - m) ** 2) * il2).sum(1))
-        beta = np.linalg.solve(
-            np.exp(2 * H[D, a]) * np.exp(-0.5 * (((X[:, None] - X[None]) ** 2) * il2).sum(-1))
-            + np.exp(2 * H[D + 1, a]) * np.eye(n),
-            Y[:, a],
-        )
-        grad[:, a] = il2 * ((X - m) * (k * beta)[:, None]).sum(0)
-    np.testing.assert_allclose(V, grad, rtol=1e-10, atol=1e-12)
+    zero = np.zeros((D, D))
+
+    def library(X, Y, H, m):
+        return gp_moments(X, Y, H, m, zero, model_uncertainty=model_uncertainty)
+
+    def plain(X, Y, H, m):
+        """Mean, variance (or gp2's jitter) and, for V = inv(s) cov[x, f] -> E[grad f]
+        (Stein), the gradient of the mean function at m."""
+        mean, var = mean_function(X, Y, H, m[None, :])
+        S = np.diag(var[0]) if model_uncertainty else GP2_JITTER * np.eye(E)
+        grad = np.empty((D, E))
+        for a in range(E):
+            il2 = np.exp(-2 * H[:D, a])
+            k = np.exp(2 * H[D, a] - 0.5 * (((X - m) ** 2) * il2).sum(1))
+            beta = np.linalg.solve(
+                np.exp(2 * H[D, a]) * np.exp(-0.5 * (((X[:, None] - X[None]) ** 2) * il2
+                                                     ).sum(-1))
+                + np.exp(2 * H[D + 1, a]) * np.eye(n),
+                Y[:, a],
+            )
+            grad[:, a] = il2 * ((X - m) * (k * beta)[:, None]).sum(0)
+        return mean[0], S, grad
+
+    assert_agree(library, plain, X, Y, H, m, what="M, S, V")
     # the reference's deterministic predictor agrees too
-    ref_mean, ref_var = gp_predict_ref(X, Y, H, m)
-    np.testing.assert_allclose(ref_mean, mean[0], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(ref_var, var[0], rtol=1e-8, atol=1e-12)
+    assert_agree(lambda *a: gp_predict_ref(*a), lambda *a: [v[0] for v in mean_function(
+        *a[:3], a[3][None, :])], X, Y, H, m, what="gp_predict_ref")
 
 
 def test_squash_trig_cost_zero_input_variance_are_plain_functions():
     m = np.array([0.4, -1.3, 2.0])
     zero = np.zeros((3, 3))
     u_max = np.array([1.0, 2.0, 0.5])
-    M, S, C = squash_moments(m, zero, u_max)
-    np.testing.assert_allclose(M, squash(m, u_max), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(S, 0.0, atol=1e-15)
-    dsquash = u_max * (9 * np.cos(m) + 3 * np.cos(3 * m)) / 8
-    np.testing.assert_allclose(C, np.diag(dsquash), rtol=1e-12, atol=1e-15)
 
-    M, V, C = trig_moments(m, zero, [0, 2])
-    np.testing.assert_allclose(M, [np.sin(m[0]), np.cos(m[0]), np.sin(m[2]), np.cos(m[2])],
-                               rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(V, 0.0, atol=1e-15)
-    C_expected = np.zeros((3, 4))
-    C_expected[0, :2] = [np.cos(m[0]), -np.sin(m[0])]
-    C_expected[2, 2:] = [np.cos(m[2]), -np.sin(m[2])]
-    np.testing.assert_allclose(C, C_expected, rtol=1e-12, atol=1e-15)
+    def plain_squash(m, u_max):
+        dsquash = u_max * (9 * np.cos(m) + 3 * np.cos(3 * m)) / 8
+        return squash(m, u_max), zero, np.diag(dsquash)
+
+    assert_agree(lambda m, u: squash_moments(m, zero, u), plain_squash, m, u_max,
+                 what="squash")
+
+    def plain_trig(m):
+        C = np.zeros((3, 4))
+        C[0, :2] = [np.cos(m[0]), -np.sin(m[0])]
+        C[2, 2:] = [np.cos(m[2]), -np.sin(m[2])]
+        return [np.sin(m[0]), np.cos(m[0]), np.sin(m[2]), np.cos(m[2])], np.zeros((4, 4)), C
+
+    assert_agree(lambda m: trig_moments(m, zero, [0, 2]), plain_trig, m, what="trig")
 
     z = np.array([0.1, 0.2, 0.3])
     W = np.diag([1.0, 2.0, 3.0])
-    L, S = saturating_cost_moments(m, zero, z, W)
-    assert L == pytest.approx(1 - np.exp(-0.5 * (m - z) @ W @ (m - z)), rel=1e-12)
-    assert S == 0.0
+    assert_agree(lambda m, z, W: saturating_cost_moments(m, zero, z, W),
+                 lambda m, z, W: (1 - np.exp(-0.5 * (m - z) @ W @ (m - z)), 0.0), m, z, W,
+                 what="cost")
+    assert saturating_cost_moments(m, zero, z, W)[1] == 0.0
 
 
 # ----------------------------------------------------------------- PSD (hypothesis)
-def assert_sym_psd(A: np.ndarray, what: str):
-    np.testing.assert_allclose(A, A.T, rtol=1e-12, atol=1e-15 * np.max(np.abs(A)))
-    lo = np.linalg.eigvalsh((A + A.T) / 2).min()
-    assert lo >= -1e-9 * max(1.0, np.max(np.abs(A))), f"{what}: min eigenvalue {lo}"
+def assert_sym_psd(covariances, *args, what: tuple[str, ...]):
+    """Each matrix of ``covariances(*args)`` is symmetric within the multiple of its
+    rounding floor, and its eigenvalues are above minus that multiple of ``dim`` floors
+    (rounding moves an eigenvalue by at most ``||dA||_2 <= dim max |dA_ij|``, Weyl)."""
+    mats = [np.asarray(A, float) for A in covariances(*args)]
+    for A, floor, name in zip(mats, floor_of(covariances, *args), what, strict=True):
+        assert_within_floor(A, A.T, floor, what=f"{name}: symmetry")
+        lo = np.linalg.eigvalsh((A + A.T) / 2).min()
+        assert lo >= -MULTIPLE * A.shape[0] * floor, f"{name}: min eigenvalue {lo}"
 
 
 @settings(max_examples=25, deadline=None, derandomize=True, database=None)
@@ -341,10 +367,12 @@ def assert_sym_psd(A: np.ndarray, what: str):
 def test_gp_covariances_symmetric_psd(seed, n, D, E, model_uncertainty, s_scale):
     X, Y, H, m, _ = gp_case(seed, n, D, E)
     s = random_cov(np.random.default_rng(seed + 1), D, scale=s_scale)
-    M, S, V = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
-    assert_sym_psd(S, "S")
-    sV = s @ V
-    assert_sym_psd(np.block([[s, sV], [sV.T, S]]), "joint covariance of (x, f)")
+
+    def covariances(X, Y, H, m, s):
+        M, S, V = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
+        return S, np.block([[s, s @ V], [(s @ V).T, S]])
+
+    assert_sym_psd(covariances, X, Y, H, m, s, what=("S", "joint covariance of (x, f)"))
 
 
 @settings(max_examples=25, deadline=None, derandomize=True, database=None)
@@ -353,13 +381,17 @@ def test_squash_and_trig_covariances_symmetric_psd(seed, D, v_scale):
     rng = np.random.default_rng(seed)
     m = 2 * rng.normal(size=D)
     v = random_cov(rng, D, scale=v_scale)
-    M, S, C = squash_moments(m, v, rng.uniform(0.5, 3.0, size=D))
-    assert_sym_psd(S, "squash S")
-    assert_sym_psd(np.block([[v, v @ C], [(v @ C).T, S]]), "joint of (x, u)")
+
+    def joint(moments):
+        def covariances(m, v, *rest):
+            _, S, C = moments(m, v, *rest)
+            return S, np.block([[v, v @ C], [(v @ C).T, S]])
+        return covariances
+
+    u_max = rng.uniform(0.5, 3.0, size=D)
+    assert_sym_psd(joint(squash_moments), m, v, u_max, what=("squash S", "joint of (x, u)"))
     angles = sorted(rng.choice(D, size=rng.integers(1, D + 1), replace=False).tolist())
-    M, V, C = trig_moments(m, v, angles)
-    assert_sym_psd(V, "trig V")
-    assert_sym_psd(np.block([[v, v @ C], [(v @ C).T, V]]), "joint of (x, trig x)")
+    assert_sym_psd(joint(trig_moments), m, v, angles, what=("trig V", "joint of (x, trig x)"))
 
 
 # ------------------------------------------------------------ gradients vs FD
@@ -379,7 +411,8 @@ def _check_jacobian(numeric, symbolic, m0, s0, h=1e-5):
     y = ca.vertcat(*[ca.vec(o) for o in symbolic(m, s)])
     J_fun = ca.Function("J", [m, s], [y, ca.jacobian(y, ca.vertcat(m, ca.vec(s)))])
     y0, J = (np.array(a) for a in J_fun(m0, s0))
-    np.testing.assert_allclose(y0.ravel(), _flat(numeric(m0, s0)), rtol=1e-12, atol=1e-14)
+    assert_within_floor(y0.ravel(), _flat(numeric(m0, s0)),
+                        floor_of(lambda *a: _flat(numeric(*a)), m0, s0)[0], what="values")
     scale = max(1.0, np.max(np.abs(J)))
     for i in range(D):
         e = np.zeros(D)
@@ -443,8 +476,8 @@ def test_numbers_sx_mx_agree(which, sym):
     assert all(isinstance(o, sym) for o in outs)
     got = ca.Function("f", [m, s], list(outs))(m0, s0)
     got = got if isinstance(got, tuple) else (got,)
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_allclose(np.array(g).reshape(np.shape(w)), w, rtol=1e-12, atol=1e-14)
+    got = [np.array(g).reshape(np.shape(w)) for g, w in zip(got, want, strict=True)]
+    assert_matches(got, call, X, Y, H, m0, s0)  # the numeric call's floor
 
 
 @pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
@@ -457,9 +490,11 @@ def test_symbolic_training_data_agrees(sym, model_uncertainty):
     m, s = sym.sym("m", D), sym.sym("s", D, D)
     outs = gp_moments(X, Y, H, m, s, model_uncertainty=model_uncertainty)
     got = ca.Function("f", [X, Y, H, m, s], list(outs))(X0, Y0, H0, m0, s0)
-    for g, w in zip(got, want, strict=True):
-        # the symbolic path inverts K directly instead of by Cholesky
-        np.testing.assert_allclose(np.array(g).reshape(w.shape), w, rtol=1e-9, atol=1e-12)
+    got = [np.array(g).reshape(w.shape) for g, w in zip(got, want, strict=True)]
+    # the symbolic path inverts K directly instead of by Cholesky: the numeric call's
+    # floor, with the data moved by an ulp, carries the conditioning of K
+    assert_matches(got, lambda *a: gp_moments(*a, model_uncertainty=model_uncertainty),
+                   X0, Y0, H0, m0, s0)
 
 
 def test_function_save_load_round_trip(tmp_path):
@@ -472,8 +507,8 @@ def test_function_save_load_round_trip(tmp_path):
     for a, b in zip(f(m0, s0), g(m0, s0), strict=True):
         np.testing.assert_array_equal(np.array(a), np.array(b))
     want = gp_moments(X, Y, H, m0, s0)
-    for a, w in zip(g(m0, s0), want, strict=True):
-        np.testing.assert_allclose(np.array(a).reshape(w.shape), w, rtol=1e-12, atol=1e-14)
+    got = [np.array(a).reshape(w.shape) for a, w in zip(g(m0, s0), want, strict=True)]
+    assert_matches(got, gp_moments, X, Y, H, m0, s0)
 
 
 # ---------------------------------------------------------------------- stale cache
@@ -484,8 +519,7 @@ def test_changed_data_changes_prediction_and_back():
     Y2[4, 1] += 1.0
     changed = gp_moments(X, Y2, H, m, s)
     assert not np.allclose(changed[0], before[0], rtol=1e-6, atol=0)
-    for c, w in zip(changed, gp_moments_ref(X, Y2, H, m, s), strict=True):
-        assert_close_ref(c, w)
+    assert_matches(changed, gp_moments_ref, X, Y2, H, m, s)
     again = gp_moments(X, Y, H, m, s)
     for a, b in zip(again, before, strict=True):
         np.testing.assert_array_equal(a, b)
@@ -567,7 +601,6 @@ def test_pair_sum_path_matches_plain_graph_with_numeric_and_symbolic_weights():
     m = ca.MX.sym("m", D)
     s = ca.MX.sym("s", D, D)
     args = [ca.DM(X), ca.DM(post.beta), [ca.DM(post.iK[a]) for a in range(E)], ca.DM(H), m, s]
-    plain = ca.Function("plain", [m, s], list(gp_moments_graph(*args, True)))
     W = pair_weights(post.beta, post.iK, True)
     numeric = ca.Function("num", [m, s], list(gp_moments_graph(
         *args, True, pair_sum=pair_sum_mx, weights=W)))
@@ -577,10 +610,17 @@ def test_pair_sum_path_matches_plain_graph_with_numeric_and_symbolic_weights():
     mv = rng.normal(size=D) * 0.3
     A = rng.normal(size=(D, D))
     sv = 0.1 * A @ A.T
-    ref = [np.array(o) for o in plain(mv, sv)]
+
+    def plain_outputs(X, beta, iK, H, mv, sv):  # the plain graph, built for these data
+        args = [ca.DM(X), ca.DM(beta), [ca.DM(k) for k in iK], ca.DM(H), m, s]
+        return [np.array(o) for o in ca.Function("plain", [m, s], list(
+            gp_moments_graph(*args, True)))(mv, sv)]
+
+    data = (X, post.beta, post.iK, H, mv, sv)
+    floors = floor_of(plain_outputs, *data)
     for got in (numeric(mv, sv), symbolic(mv, sv, *[W[k] for k in Wsym])):
-        for r, g in zip(ref, got, strict=True):
-            np.testing.assert_allclose(np.array(g), r, rtol=1e-10, atol=1e-12)
+        assert_all_within_floor([np.array(g) for g in got], plain_outputs(*data), floors,
+                                what="M, S, V")
 
 
 _BAD_COVARIANCES = [
