@@ -173,3 +173,17 @@ def floor_with_data(fn: Callable, data, *args, trials: int = TRIALS, seed: int =
                   **perturbed(kwargs, rng))
 
     return measure_floor(evaluate, trials, seed)
+
+
+def assert_agree(library: Callable, reference: Callable, *args, what: str = "") -> None:
+    """``library(*args)`` equals ``reference(*args)`` output by output, within the multiple
+    of the larger of the two rounding floors: two different computations, each with its
+    own rounding (both are measured with :func:`floor_of`)."""
+    got, want = _outputs_list(library(*args)), _outputs_list(reference(*args))
+    floors = [max(a, b) for a, b in zip(floor_of(library, *args), floor_of(reference, *args),
+                                        strict=True)]
+    assert_all_within_floor(got, want, floors, what=what)
+
+
+def _outputs_list(value) -> list:
+    return list(value) if isinstance(value, (tuple, list)) else [value]

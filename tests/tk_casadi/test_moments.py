@@ -35,6 +35,7 @@ from tests.reference.pilco_moments import (
 )
 from tests.reference.rounding import (
     MULTIPLE,
+    assert_agree,
     assert_all_within_floor,
     assert_within_floor,
     floor_of,
@@ -273,15 +274,6 @@ def test_saturating_cost_monte_carlo(D):
 
 
 # --------------------------------------------------------------- zero input variance
-def assert_agree(library, reference, *args, what: str = ""):
-    """``library(*args)`` equals ``reference(*args)`` output by output, within the multiple
-    of the larger of the two rounding floors (two different computations)."""
-    got, want = library(*args), reference(*args)
-    floors = [max(a, b) for a, b in zip(floor_of(library, *args), floor_of(reference, *args),
-                                        strict=True)]
-    assert_all_within_floor(list(got), list(want), floors, what=what)
-
-
 @pytest.mark.parametrize("model_uncertainty", [True, False], ids=["gp0", "gp2"])
 @pytest.mark.parametrize("n,D,E", [(10, 1, 1), (15, 3, 2)])
 def test_gp_zero_input_variance_is_plain_prediction(n, D, E, model_uncertainty):

@@ -5,6 +5,14 @@ Checked against the dense n x n references of :mod:`tests.reference.fitc_referen
 (explicit ``C = Q_nn + Lambda``, inverses, determinants and entry-wise derivatives; the
 code under test uses M x M Cholesky factors and Woodbury), finite differences, Monte-Carlo
 sampling and, with the inducing inputs at the training inputs, the full GP.
+
+Comparisons of two evaluations of the same formulas (against the dense references, the
+NumPy rollout, one path of the library against another) allow
+:data:`~tests.reference.rounding.MULTIPLE` times the rounding floor measured by
+re-evaluating the reference with every input moved by an ulp
+(:mod:`tests.reference.rounding`); the dense n x n references invert ill-conditioned
+matrices, so their floors are far above machine precision. Comparisons of FITC with the
+full GP at Z = X state the model difference the ridge makes, measured, plus that floor.
 """
 
 from __future__ import annotations
@@ -23,6 +31,14 @@ from tests.reference.fitc_reference import (
     fitc_weights_ref,
 )
 from tests.reference.numpy_rollout import np_expected_return, np_gp
+from tests.reference.rounding import (
+    MULTIPLE,
+    assert_agree,
+    assert_all_within_floor,
+    assert_within_floor,
+    floor_of,
+    floor_with_data,
+)
 from tests.tk_casadi.rollout_cases import (
     M0,
     S0,
@@ -49,8 +65,6 @@ from tk_casadi.learner import LearnerOptions
 from tk_casadi.moments import fitc_moments
 from tk_casadi.rollout import DynamicsData, build_return_function
 
-RTOL_REF = 1e-8
-
 
 def case(seed: int = 0, n: int = 30, D: int = 2, E: int = 2, M: int = 8, noise: float = 0.1):
     """Training data, hyper-parameters and inducing inputs (a random subset, jittered)."""
@@ -74,11 +88,13 @@ def test_lml_and_gradient_match_dense_reference_and_finite_differences(seed, rid
     X, Y, H, Z = case(seed, n=25, D=3, E=1, M=6)
     y, h = Y[:, 0], H[:, 0]
     lml, gh, gz = fitc_lml_and_gradient(X, y, h, Z, ridge)
-    assert lml == pytest.approx(fitc_lml_ref(X, y, h, Z, ridge), rel=1e-10)
-    gh_ref, gz_ref = fitc_lml_grad_ref(X, y, h, Z, ridge)
+    args = (X, y, h, Z, ridge)
+    assert_within_floor(lml, fitc_lml_ref(*args), floor_of(fitc_lml_ref, *args)[0],
+                        what="lml")
+    gh_ref, gz_ref = fitc_lml_grad_ref(*args)
+    assert_all_within_floor([gh, gz], [gh_ref, gz_ref], floor_of(fitc_lml_grad_ref, *args),
+                            what="gradient")
     scale = max(np.abs(gh_ref).max(), np.abs(gz_ref).max())
-    assert np.abs(gh - gh_ref).max() < 1e-8 * scale
-    assert np.abs(gz - gz_ref).max() < 1e-8 * scale
     # central differences of our own value (step 1e-5: error ~1e-9 relative here)
     eps = 1e-5
     fd_h = [(fitc_lml_and_gradient(X, y, h + eps * e, Z, ridge, False)[0]
@@ -95,42 +111,57 @@ def test_lml_and_gradient_match_dense_reference_and_finite_differences(seed, rid
 def test_total_lml_sums_outputs_and_shares_the_inducing_gradient():
     X, Y, H, Z = case(3, E=3)
     total, gH, gZ = fitc_lml_total(X, Y, H, Z)
-    parts = [fitc_lml_and_gradient(X, Y[:, a], H[:, a], Z) for a in range(3)]
-    assert total == pytest.approx(sum(p[0] for p in parts), rel=1e-12)
-    assert np.allclose(gH, np.stack([p[1] for p in parts], axis=1), rtol=1e-12)
-    assert np.allclose(gZ, sum(p[2] for p in parts), rtol=1e-12)
+
+    def summed_parts(X, Y, H, Z):
+        parts = [fitc_lml_and_gradient(X, Y[:, a], H[:, a], Z) for a in range(3)]
+        return (sum(p[0] for p in parts), np.stack([p[1] for p in parts], axis=1),
+                sum(p[2] for p in parts))
+
+    assert_all_within_floor([total, gH, gZ], summed_parts(X, Y, H, Z),
+                            floor_of(summed_parts, X, Y, H, Z), what="lml, dH, dZ")
 
 
 def test_model_lml_is_the_fitc_lml():
     X, Y, H, Z = case(4)
     model = SparseGPModel.from_data(X, Y, H, Z)
-    ref = [fitc_lml_ref(X, Y[:, a], H[:, a], Z) for a in range(2)]
-    assert np.allclose(model.log_marginal_likelihood(), ref, rtol=1e-10)
-    assert model.log_marginal_likelihood(total=True) == pytest.approx(sum(ref), rel=1e-10)
+
+    def reference(X, Y, H, Z):
+        ref = np.array([fitc_lml_ref(X, Y[:, a], H[:, a], Z) for a in range(2)])
+        return ref, ref.sum()
+
+    assert_all_within_floor(
+        [model.log_marginal_likelihood(), model.log_marginal_likelihood(total=True)],
+        reference(X, Y, H, Z), floor_of(reference, X, Y, H, Z), what="lml, total")
 
 
 # ------------------------------------------------------------ posterior, prediction
 def test_weights_and_prediction_match_dense_reference():
     X, Y, H, Z = case(5, E=2, M=10)
     model = SparseGPModel.from_data(X, Y, H, Z)
-    beta, iK = fitc_weights_ref(X, Y, H, Z)
-    assert np.allclose(model.posterior.beta, beta, rtol=1e-7, atol=1e-9 * np.abs(beta).max())
-    assert np.allclose(model.posterior.iK, iK, rtol=1e-7, atol=1e-9 * np.abs(iK).max())
+    assert_all_within_floor([model.posterior.beta, model.posterior.iK],
+                            fitc_weights_ref(X, Y, H, Z),
+                            floor_of(fitc_weights_ref, X, Y, H, Z), what="beta, iK")
     xs = np.random.default_rng(0).uniform(-2.5, 2.5, size=(15, 2))
-    mean_ref, var_ref = fitc_predict_ref(X, Y, H, Z, xs)
     mean, var = model.predict(xs)
-    assert np.allclose(mean, mean_ref, rtol=1e-9, atol=1e-11)
-    assert np.allclose(var, var_ref, rtol=1e-8, atol=1e-11)
+    assert_all_within_floor([mean, var], fitc_predict_ref(X, Y, H, Z, xs),
+                            floor_of(fitc_predict_ref, X, Y, H, Z, xs), what="mean, var")
     assert np.all(var >= 0)
+
+    def batch(X, Y, H, Z, x):  # the batch path, the library's other way to predict
+        mean, var = SparseGPModel.from_data(X, Y, H, Z).predict(x[None, :])
+        return mean[0], var[0], var[0] + np.exp(2 * H[-1])
+
     # one point, noise, and the CasADi Function agree with the batch path
     m1, v1 = model.predict(xs[3], include_noise=True)
-    assert np.allclose(m1, mean[3]) and np.allclose(v1, var[3] + np.exp(2 * H[-1]))
+    floors = floor_of(batch, X, Y, H, Z, xs[3])
+    assert_all_within_floor([m1, v1], [mean[3], var[3] + np.exp(2 * H[-1])],
+                            [floors[0], floors[2]], what="one point, with noise")
     fm, fv = model.predict_function(xs[3])
-    assert np.allclose(np.array(fm).ravel(), mean[3], rtol=1e-12)
-    assert np.allclose(np.array(fv).ravel(), var[3], rtol=1e-9, atol=1e-12)
+    assert_all_within_floor([np.array(fm).ravel(), np.array(fv).ravel()], [mean[3], var[3]],
+                            floors[:2], what="predict_function")
     x = ca.SX.sym("x", 2)
     f = ca.Function("f", [x], list(model.predict_function(x)))
-    assert np.allclose(np.array(f(xs[3])[0]).ravel(), mean[3], rtol=1e-12)
+    assert_within_floor(np.array(f(xs[3])[0]).ravel(), mean[3], floors[0], what="SX")
 
 
 def test_sparse_equals_full_when_the_inducing_inputs_are_the_training_inputs():
@@ -163,7 +194,10 @@ def test_sparse_equals_full_in_the_rollout():
 
     The ridge must be small against the smallest eigenvalue of the noise-free ``K``
     (~1e-8 here, condition numbers up to 1e10): the return then moves by
-    -4e-4 / -1e-5 / -1e-7 / -1.4e-9 relative at ridge 1e-6 / 1e-8 / 1e-10 / 1e-12."""
+    -4e-4 / -1e-5 / -1e-7 / -1.4e-9 relative at ridge 1e-6 / 1e-8 / 1e-10 / 1e-12 (the last
+    within the rounding floors of the two returns, ~1e-9 relative each). Allowed: 2e-8 of
+    model difference plus the multiple of both returns' floors (NumPy's for the values, the
+    library's, theta moved by an ulp, for the gradients)."""
     full = cartpole_model()
     sparse = SparseGPModel.from_data(full.inputs, full.targets, full.log_hyp, full.inputs,
                                      ridge=1e-12)
@@ -174,9 +208,16 @@ def test_sparse_equals_full_in_the_rollout():
     th = ca.MX.sym("th", policy.n_params)
     grads = [ca.Function("g", [th], [ca.gradient(J(th, M0, S0)[0], th)]) for J in (Jf, Js)]
     jf, js = float(Jf(theta, M0, S0)[0]), float(Js(theta, M0, S0)[0])
-    assert js == pytest.approx(jf, rel=2e-8)
+
+    def J_np(d, *args):
+        return float(np_expected_return(d, policy, spec, *args)[0])
+
+    floor = sum(floor_with_data(J_np, DynamicsData.from_model(model), theta, M0, S0)[0]
+                for model in (full, sparse))
+    assert abs(js - jf) <= 2e-8 * abs(jf) + MULTIPLE * floor
     gf, gs = (np.array(g(theta)).ravel() for g in grads)
-    assert np.abs(gs - gf).max() < 1e-7 * np.abs(gf).max()
+    g_floor = sum(floor_of(lambda t, g=g: np.array(g(t)).ravel(), theta)[0] for g in grads)
+    assert np.abs(gs - gf).max() <= 1e-7 * np.abs(gf).max() + MULTIPLE * g_floor
 
 
 def test_sparse_rollout_matches_numpy_rollout_with_the_fitc_weights():
@@ -189,8 +230,12 @@ def test_sparse_rollout_matches_numpy_rollout_with_the_fitc_weights():
     spec, policy = cartpole_spec(6), rbf_policy()
     theta = rbf_theta(policy, 1)
     J = float(build_return_function(data, policy, spec)(theta, M0, S0)[0])
-    assert J == pytest.approx(np_expected_return(data, policy, spec, theta, M0, S0)[0],
-                              rel=1e-8)
+
+    def J_np(d, *args):
+        return float(np_expected_return(d, policy, spec, *args)[0])
+
+    assert_within_floor(J, J_np(data, theta, M0, S0),
+                        floor_with_data(J_np, data, theta, M0, S0)[0], what="return")
 
 
 def test_prediction_error_shrinks_as_the_number_of_inducing_inputs_grows():
@@ -220,13 +265,11 @@ def test_fitc_moments_match_loop_reference(seed, D, E, M):
     X, Y, H, Z = case(seed, n=20, D=D, E=E, M=M)
     rng = np.random.default_rng(seed)
     m, s = rng.normal(size=D) * 0.5, random_cov(rng, D, 0.2)
-    got = fitc_moments(X, Y, H, Z, m, s)
-    ref = fitc_moments_ref(X, Y, H, Z, m, s)
-    for g, r in zip(got, ref, strict=True):
-        assert np.allclose(g, r, rtol=RTOL_REF, atol=1e-10 * max(np.abs(r).max(), 1.0))
-    model = SparseGPModel.from_data(X, Y, H, Z)
-    for g, r in zip(model.moments(m, s), got, strict=True):
-        assert np.allclose(g, r, rtol=1e-12, atol=1e-14)
+    args = (X, Y, H, Z, m, s)
+    assert_all_within_floor(list(fitc_moments(*args)), fitc_moments_ref(*args),
+                            floor_of(fitc_moments_ref, *args), what="M, S, V")
+    assert_agree(lambda X, Y, H, Z, m, s: SparseGPModel.from_data(X, Y, H, Z).moments(m, s),
+                 fitc_moments, *args, what="model.moments")
 
 
 def test_fitc_moments_monte_carlo():
@@ -264,20 +307,26 @@ def test_fitc_moments_monte_carlo():
 
 def test_fitc_moments_at_zero_variance_are_the_prediction_and_accept_symbols():
     X, Y, H, Z = case(9)
-    model = SparseGPModel.from_data(X, Y, H, Z)
     x = np.array([0.4, -0.1])
-    M, S, V = fitc_moments(X, Y, H, Z, x, np.zeros((2, 2)))
-    mean, var = model.predict(x)
-    assert np.allclose(M, mean, rtol=1e-10)
-    assert np.allclose(np.diag(S), var, rtol=1e-7, atol=1e-12)
-    assert abs(S[0, 1]) < 1e-12
+
+    def at_zero_variance(X, Y, H, Z, x):
+        M, S, _ = fitc_moments(X, Y, H, Z, x, np.zeros((2, 2)))
+        return M, np.diag(S), S[0, 1]
+
+    def prediction(X, Y, H, Z, x):
+        mean, var = SparseGPModel.from_data(X, Y, H, Z).predict(x)
+        return mean, var, 0.0
+
+    assert_agree(at_zero_variance, prediction, X, Y, H, Z, x, what="M, diag S, S_01")
     for sym in (ca.SX, ca.MX):
         m_s, s_s = sym.sym("m", 2), sym.sym("s", 2, 2)
         out = fitc_moments(X, Y, H, Z, m_s, s_s)
         f = ca.Function("f", [m_s, s_s], list(out))
         s_num = random_cov(np.random.default_rng(0), 2)
-        for a, b in zip(f(x, s_num), fitc_moments(X, Y, H, Z, x, s_num), strict=True):
-            assert np.allclose(np.array(a).reshape(b.shape), b, rtol=1e-12, atol=1e-14)
+        want = fitc_moments(X, Y, H, Z, x, s_num)
+        got = [np.array(a).reshape(b.shape) for a, b in zip(f(x, s_num), want, strict=True)]
+        assert_all_within_floor(got, list(want), floor_of(fitc_moments, X, Y, H, Z, x, s_num),
+                                what=sym.__name__)
     with pytest.raises(TypeError, match="numeric training data"):
         fitc_moments(ca.SX.sym("X", 30, 2), Y, H, Z, x, np.eye(2))
 
@@ -457,11 +506,12 @@ def test_initial_log_hyp_gives_the_stds_the_bounds_use():
 def test_np_gp_reference_agrees_with_the_loop_reference_for_fitc_weights():
     """The vectorised NumPy moments used by the rollout reference accept FITC weights."""
     X, Y, H, Z = case(13, n=20, D=2, E=2, M=6)
-    beta, iK = fitc_weights_ref(X, Y, H, Z)
     m, s = np.array([0.1, 0.2]), random_cov(np.random.default_rng(2), 2)
-    for a, b in zip(np_gp(Z, beta, iK, H, m, s), fitc_moments_ref(X, Y, H, Z, m, s),
-                    strict=True):
-        assert np.allclose(a, b, rtol=1e-8, atol=1e-12)
+
+    def vectorised(X, Y, H, Z, m, s):
+        return np_gp(Z, *fitc_weights_ref(X, Y, H, Z), H, m, s)
+
+    assert_agree(vectorised, fitc_moments_ref, X, Y, H, Z, m, s, what="np_gp")
 
 
 def test_learner_switches_to_the_sparse_gp_above_max_full_points():
