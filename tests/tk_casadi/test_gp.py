@@ -1,4 +1,11 @@
-"""Tests of tk_casadi.gp: LML and gradient, IPOPT fitting, the immutable GPModel."""
+"""Tests of tk_casadi.gp: LML and gradient, IPOPT fitting, the immutable GPModel.
+
+Values that two computations of the same formulas give (against the loop references below,
+one path of the library against another) agree within
+:data:`~tests.reference.rounding.MULTIPLE` times the rounding floor measured by evaluating
+the reference side again with every input (data included) moved by an ulp
+(:mod:`tests.reference.rounding`). Fits are compared at the optimiser's tolerances instead.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +18,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.reference.rounding import (
+    MULTIPLE,
+    assert_agree,
+    assert_all_within_floor,
+    assert_within_floor,
+    floor_of,
+)
 from tk_casadi.errors import DataError, FitWarning, JitterWarning
 from tk_casadi.gp import (
     GPFitOptions,
@@ -139,8 +153,9 @@ def test_lml_and_gradient_match_loop_reference_and_finite_differences():
     y = np.sin(X[:, 0]) + 0.1 * rng.standard_normal(25)
     h = np.array([0.2, -0.3, 0.5, 0.1, -1.5])
     lml, grad = lml_and_gradient(X, y, h)
-    assert lml == pytest.approx(ref_lml(X, y, h), rel=1e-10, abs=1e-9)
-    np.testing.assert_allclose(grad, ref_lml_grad(X, y, h), rtol=1e-8, atol=1e-8)
+    assert_within_floor(lml, ref_lml(X, y, h), floor_of(ref_lml, X, y, h)[0], what="lml")
+    assert_within_floor(grad, ref_lml_grad(X, y, h), floor_of(ref_lml_grad, X, y, h)[0],
+                        what="gradient")
     eps = 1e-5
     fd = np.array([
         (ref_lml(X, y, h + eps * e) - ref_lml(X, y, h - eps * e)) / (2 * eps)
@@ -156,8 +171,9 @@ def test_lml_hessian_matches_loop_reference_and_finite_differences(n, D):
     y = np.sin(X.sum(1)) + 0.1 * rng.standard_normal(n)
     h = np.r_[rng.normal(0.0, 0.3, D), 0.2, -1.2]
     H = lml_hessian(X, y, h)
-    np.testing.assert_allclose(H, H.T, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(H, ref_lml_hessian(X, y, h), rtol=1e-8, atol=1e-8)
+    floor = floor_of(ref_lml_hessian, X, y, h)[0]
+    assert_within_floor(H, H.T, floor, what="symmetry")
+    assert_within_floor(H, ref_lml_hessian(X, y, h), floor, what="Hessian")
     eps = 1e-5
     fd = np.column_stack([
         (lml_and_gradient(X, y, h + eps * e)[1] - lml_and_gradient(X, y, h - eps * e)[1])
@@ -175,8 +191,8 @@ def test_lml_callback_gives_casadi_the_exact_hessian():
     h0 = np.array([0.1, 0.4, -0.2, -2.0])
     cb = LMLCallback("lml_hess", X, y, hessian=True)
     f = ca.Function("f", [h], [ca.hessian(cb(h), h)[0]])
-    np.testing.assert_allclose(np.array(f(h0)), ref_lml_hessian(X, y, h0), rtol=1e-8,
-                               atol=1e-8)
+    assert_within_floor(np.array(f(h0)), ref_lml_hessian(X, y, h0),
+                        floor_of(ref_lml_hessian, X, y, h0)[0], what="Hessian")
     assert cb.n_hess == 1
     # without hessian=True CasADi has no second derivatives of the callback
     plain = LMLCallback("lml_plain", X, y)
@@ -194,7 +210,8 @@ def test_lml_callback_buffer_and_dm_paths_agree():
     assert cb.has_eval_buffer()
     direct = [np.array(v).ravel() for v in cb.eval([ca.DM(h0)])]
     through = float(ca.Function("f", [hs := ca.MX.sym("h", 4)], [cb(hs)])(h0))
-    assert direct[0][0] == through == pytest.approx(ref_lml(X, y, h0), rel=1e-10)
+    assert direct[0][0] == through
+    assert_within_floor(through, ref_lml(X, y, h0), floor_of(ref_lml, X, y, h0)[0])
 
 
 def test_lml_callback_gives_casadi_the_exact_gradient():
@@ -206,8 +223,9 @@ def test_lml_callback_gives_casadi_the_exact_gradient():
     f = ca.Function("f", [h], [cb(h), ca.gradient(cb(h), h)])
     h0 = np.array([0.1, 0.4, -0.2, -2.0])
     val, grad = f(h0)
-    assert float(val) == pytest.approx(ref_lml(X, y, h0), rel=1e-10)
-    np.testing.assert_allclose(np.array(grad).ravel(), ref_lml_grad(X, y, h0), rtol=1e-8)
+    assert_within_floor(float(val), ref_lml(X, y, h0), floor_of(ref_lml, X, y, h0)[0])
+    assert_within_floor(np.array(grad).ravel(), ref_lml_grad(X, y, h0),
+                        floor_of(ref_lml_grad, X, y, h0)[0])
 
 
 def test_lml_callback_switches_target_and_resets_its_cache():
@@ -222,8 +240,10 @@ def test_lml_callback_switches_target_and_resets_its_cache():
     cb.set_target(Y[:, 1])
     assert (cb.n_value, cb.n_grad) == (0, 0)
     val, grad = f(h0)  # the same point: must not reuse the first column's factor
-    assert float(val) == pytest.approx(ref_lml(X, Y[:, 1], h0), rel=1e-10)
-    np.testing.assert_allclose(np.array(grad).ravel(), ref_lml_grad(X, Y[:, 1], h0), rtol=1e-8)
+    y = Y[:, 1]
+    assert_within_floor(float(val), ref_lml(X, y, h0), floor_of(ref_lml, X, y, h0)[0])
+    assert_within_floor(np.array(grad).ravel(), ref_lml_grad(X, y, h0),
+                        floor_of(ref_lml_grad, X, y, h0)[0])
     with pytest.raises(ValueError, match="15 entries"):
         cb.set_target(Y[:5, 0])
 
@@ -261,8 +281,9 @@ def test_fit_improves_on_initial_point_and_is_a_local_optimum(fitted):
         def obj(v, a=a):
             return -lml_and_gradient(X, Y[:, a], v)[0] + ref_penalty(v, log_std_x, opts)
 
-        assert model.fit_report.objective[a] == pytest.approx(obj(h), rel=1e-9, abs=1e-9)
-        assert model.fit_report.objective_init[a] == pytest.approx(obj(H0[:, a]), rel=1e-9)
+        assert_within_floor(model.fit_report.objective[a], obj(h), floor_of(obj, h)[0])
+        assert_within_floor(model.fit_report.objective_init[a], obj(H0[:, a]),
+                            floor_of(obj, H0[:, a])[0])
         assert model.log_marginal_likelihood()[a] > lml_and_gradient(X, Y[:, a], H0[:, a])[0]
         for _ in range(20):
             step = 0.05 * rng.standard_normal(h.size)
@@ -320,17 +341,25 @@ def test_fit_posterior_equals_a_fresh_factorisation(max_points, monkeypatch):
         assert len(seen[0]) == 2 and all(f is not None for f in seen[0])
     else:
         assert seen[0] is None
-    fresh = GPModel.from_data(X, Y, model.log_hyp).posterior
+
+    def fresh(X, Y, H):  # a fresh factorisation, and L L^T K^-1, which should be I
+        post = GPModel.from_data(X, Y, H).posterior
+        return (post.beta, post.iK, post.chol,
+                np.array([L @ L.T @ iK for L, iK in zip(post.chol, post.iK, strict=True)]))
+
     post = model.posterior
-    for name in ("beta", "iK", "chol"):
-        a, b = getattr(post, name), getattr(fresh, name)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max(), err_msg=name)
+    floors = floor_of(fresh, X, Y, model.log_hyp)
+    assert_all_within_floor([post.beta, post.iK, post.chol], fresh(X, Y, model.log_hyp)[:3],
+                            floors[:3], what="beta, iK, chol")
     np.testing.assert_array_equal(post.iK, np.transpose(post.iK, (0, 2, 1)))
     np.testing.assert_array_equal(post.jitter, 0.0)
     n = X.shape[0]
-    for a in range(Y.shape[1]):  # the reused pieces fit together: L L^T K^-1 = I
-        L = post.chol[a]
-        np.testing.assert_allclose(L @ L.T @ post.iK[a], np.eye(n), atol=1e-8)
+    # the reused pieces fit together: L L^T K^-1 = I, up to a fresh factorisation's floor
+    # of the same product (it carries the conditioning of K)
+    eye = np.broadcast_to(np.eye(n), post.iK.shape)
+    assert_within_floor([L @ L.T @ iK for L, iK in zip(post.chol, post.iK, strict=True)],
+                        eye, floors[3] + np.abs(fresh(X, Y, model.log_hyp)[3] - eye).max(),
+                        what="L L^T K^-1")
 
 
 def test_posterior_rejects_factors_of_the_wrong_size(fitted):
@@ -468,13 +497,17 @@ def test_predict_matches_slow_reference(fitted):
     rng = np.random.default_rng(8)
     Xq = rng.uniform(-2.5, 2.5, size=(5, 2))
     mean_b, var_b = model.predict(Xq)
+
+    def single(X, Y, H, x):
+        return GPModel.from_data(X, Y, H).predict(x)
+
     for i, x in enumerate(Xq):
-        rm, rv = ref_predict(X, Y, model.log_hyp, x)
+        args = (X, Y, model.log_hyp, x)
         m1, v1 = model.predict(x)
-        np.testing.assert_allclose(m1, rm, rtol=1e-8, atol=1e-10)
-        np.testing.assert_allclose(v1, rv, rtol=1e-6, atol=1e-10)
-        np.testing.assert_allclose(mean_b[i], m1, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(var_b[i], v1, rtol=1e-8, atol=1e-10)  # alpha^2 ~ 1 cancels
+        # the latent variance alpha^2 - k^T K^-1 k cancels: both sides' floors count
+        assert_agree(single, ref_predict, *args, what="one point vs reference")
+        assert_all_within_floor([mean_b[i], var_b[i]], [m1, v1], floor_of(single, *args),
+                                what="batch vs one point")
     _, vn = model.predict(Xq, include_noise=True)
     np.testing.assert_allclose(vn - var_b, np.exp(2 * model.log_hyp[-1])[None, :].repeat(5, 0))
 
@@ -485,13 +518,16 @@ def test_predict_function_numeric_sx_mx_agree(fitted):
     assert F is model.predict_function  # built once
     x = np.array([0.3, -1.1])
     num = [np.array(v).ravel() for v in F(x)]
+    X, Y = model.inputs, model.targets
+    floors = floor_of(lambda X, Y, H, x: [np.array(v).ravel() for v in GPModel.from_data(
+        X, Y, H).predict_function(x)], X, Y, model.log_hyp, x)
     for sym in (ca.SX, ca.MX):
         xs = sym.sym("x", 2)
         mean, var = F(xs)
         assert isinstance(mean, sym)
         out = ca.Function("g", [xs], [mean, var])(x)
-        for a, b in zip(out, num, strict=True):
-            np.testing.assert_allclose(np.array(a).ravel(), b, rtol=1e-12, atol=1e-14)
+        assert_all_within_floor([np.array(a).ravel() for a in out], num, floors,
+                                what=sym.__name__)
 
 
 def test_predict_function_save_load_round_trip(fitted, tmp_path):
@@ -530,17 +566,25 @@ def test_new_data_gives_new_model_and_old_predictions_are_unchanged(fitted):
 def test_zero_variance_moments_equal_predict(fitted):
     _, _, model = fitted
     x = np.array([0.2, -0.6])
-    mean, var = model.predict(x)
-    M, S, V = model.moments(x, np.zeros((2, 2)))
-    np.testing.assert_allclose(M, mean, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(np.diag(S), var, rtol=1e-6, atol=1e-10)
-    np.testing.assert_allclose(S - np.diag(np.diag(S)), 0.0, atol=1e-10)
-    # V = inv(s) cov[x, f] tends to the Jacobian of the mean (Stein's lemma)
-    xs = ca.MX.sym("x", 2)
-    J = ca.Function("J", [xs], [ca.jacobian(model.predict_function(xs)[0], xs)])(x)
-    np.testing.assert_allclose(V, np.array(J).T, rtol=1e-8, atol=1e-10)
-    M2, S2, _ = model.moments(x, np.zeros((2, 2)), model_uncertainty=False)
-    np.testing.assert_allclose(M2, mean, rtol=1e-10, atol=1e-12)
+    zero = np.zeros((2, 2))
+
+    def moments(X, Y, H, x):
+        gp = GPModel.from_data(X, Y, H)
+        M, S, V = gp.moments(x, zero)
+        M2 = gp.moments(x, zero, model_uncertainty=False)[0]
+        return M, np.diag(S), S - np.diag(np.diag(S)), V, M2
+
+    def prediction(X, Y, H, x):
+        """Mean, latent variance, no covariance, and (V = inv(s) cov[x, f] tends to the
+        Jacobian of the mean, Stein's lemma) that Jacobian."""
+        gp = GPModel.from_data(X, Y, H)
+        mean, var = gp.predict(x)
+        xs = ca.MX.sym("x", 2)
+        J = ca.Function("J", [xs], [ca.jacobian(gp.predict_function(xs)[0], xs)])(x)
+        return mean, var, np.zeros((2, 2)), np.array(J).T, mean
+
+    assert_agree(moments, prediction, model.inputs, model.targets, model.log_hyp, x,
+                 what="M, diag S, off-diagonal S, V, M (gp2)")
 
 
 def test_moments_numeric_sx_mx_agree(fitted):
@@ -548,13 +592,16 @@ def test_moments_numeric_sx_mx_agree(fitted):
     m = np.array([0.1, 0.3])
     s = np.array([[0.2, 0.05], [0.05, 0.1]])
     num = model.moments(m, s)
+    floors = floor_of(lambda X, Y, H, m, s: GPModel.from_data(X, Y, H).moments(m, s),
+                      model.inputs, model.targets, model.log_hyp, m, s)
     for sym in (ca.SX, ca.MX):
         ms, ss = sym.sym("m", 2), sym.sym("s", 2, 2)
         out = model.moments(ms, ss)
         assert isinstance(out[0], sym)
         vals = ca.Function("g", [ms, ss], list(out))(m, s)
-        for a, b in zip(vals, num, strict=True):
-            np.testing.assert_allclose(np.array(a).reshape(b.shape), b, rtol=1e-9, atol=1e-12)
+        assert_all_within_floor([np.array(a).reshape(b.shape) for a, b in
+                                 zip(vals, num, strict=True)], list(num), floors,
+                                what=sym.__name__)
 
 
 def test_lml_snr_and_sizes(fitted):
@@ -578,9 +625,12 @@ def test_moments_covariance_is_symmetric_psd(fitted, m, a):
     _, _, model = fitted
     A = np.array(a).reshape(2, 2)
     s = A @ A.T
-    _, S, _ = model.moments(np.array(m), s)
-    np.testing.assert_allclose(S, S.T, atol=1e-12)
-    assert np.linalg.eigvalsh(S).min() > -1e-9
+    m = np.array(m)
+    _, S, _ = model.moments(m, s)
+    floor = floor_of(lambda m, s: model.moments(m, s)[1], m, s)[0]
+    assert_within_floor(S, S.T, floor, what="symmetry")
+    # rounding moves an eigenvalue by at most ||dS||_2 <= 2 max |dS_ij| (Weyl)
+    assert np.linalg.eigvalsh(S).min() >= -MULTIPLE * 2 * floor
 
 
 @pytest.mark.parametrize("scale", [1e-7, 1e5])
