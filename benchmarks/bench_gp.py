@@ -19,6 +19,12 @@ references run in the same process on the same data:
   per iteration on it (the floor that decides the fit's speed at small n);
 * prediction: ``predict_function`` and ``moments`` (cached CasADi Functions) vs plain
   NumPy written here.
+
+The numbers are checked before the table is trusted: values that two computations of the
+same formulas give (LML and gradient, prediction, moments) must agree within ``MULTIPLE``
+(100) times their measured rounding floor (each side evaluated again with its inputs, the
+data included, moved by an ulp; ``tests/reference/rounding.py``, the test suite's rule);
+the fits within 1e-3 of each other's objective (optimiser tolerances).
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 from tests.reference.numpy_rollout import np_gp as np_moments  # noqa: E402
+from tests.reference.rounding import MULTIPLE, floor_of  # noqa: E402
 from tk_casadi.errors import NotPositiveDefiniteError  # noqa: E402
 from tk_casadi.gp import (  # noqa: E402
     GPFitOptions,
@@ -281,17 +288,24 @@ def main() -> int:
     t_new = best_time(lambda: GPModel.from_data(X, Y, model.log_hyp), repeat=3)
     rows.append(("GPModel.from_data (posterior)", t_new, "-", np.nan, ""))
 
+    # rounding floors of both sides (NumPy's with the data moved by an ulp, MX's with h)
+    fl_np = floor_of(lambda X, y, h: lml_and_gradient(X, y, h), X, Y[:, 0], h0)
+    fl_mx = floor_of(lambda h: [np.array(v).ravel() for v in F(h)], h0)
+    fl_pf = floor_of(lambda *a: np_predict(*a)[0][0], X, post.beta, post.iK, model.log_hyp,
+                     x)[0]
+    fl_mom = floor_of(np_moments, X, post.beta, post.iK, model.log_hyp, m, s)
     # the benchmark times nothing wrong: each pair must agree, else it exits non-zero
     checks = [
-        ("LML: Callback vs MX AD", abs(v_np - v_mx[0]), 1e-8 * abs(v_np)),
+        ("LML: Callback vs MX AD", abs(v_np - v_mx[0]), MULTIPLE * max(fl_np[0], fl_mx[0])),
         ("LML gradient: Callback vs MX AD", float(np.abs(g_np - g_mx).max()),
-         1e-6 * float(np.abs(g_np).max())),
+         MULTIPLE * max(fl_np[1], fl_mx[1])),
         ("fit objective: IPOPT vs L-BFGS-B", abs(rep.objective.sum() - f_scipy),
          1e-3 * abs(f_scipy)),
         ("fit objective: exact Hessian vs L-BFGS", abs(rex.objective.sum() - rep.objective.sum()),
          1e-3 * abs(rep.objective.sum())),
-        ("predict_function vs NumPy", float(err_pf), 1e-10),
-        ("moments vs NumPy", float(err), 1e-8 * max(1.0, float(np.abs(Sn).max()))),
+        ("predict_function vs NumPy", float(err_pf), MULTIPLE * fl_pf),
+        *[(f"moments vs NumPy: {name}", float(np.abs(c - r).max()), MULTIPLE * fl)
+          for name, c, r, fl in zip("MSV", (Mc, Sc, Vc), (Mn, Sn, Vn), fl_mom, strict=True)],
     ]
     failed = [(what, got, tol) for what, got, tol in checks if not got <= tol]
     print(f"GP benchmark: n = {n}, D = {D}, E = {E}, "

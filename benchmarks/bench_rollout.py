@@ -33,12 +33,13 @@ ratios (return + gradient) / NumPy forward and (return + gradient) / return, and
 speed-up over MATLAB PILCO's ``value`` (value + gradient, 2.02 s at n = 320 under Octave on
 this machine, from issue 9: not re-measured here).
 
-Agreement with NumPy. The check is ``rel diff < max(1e-8, 10 x floor)``, where ``floor``
-is how much NumPy disagrees with *itself* when the training points are permuted (the same
-mathematics in another summation order). At n = 600 that floor is ~4e-8: the predictive
-covariance ``beta^T Q beta - tr(iK Q) + alpha^2 - M^2`` cancels terms ~1e8 times larger
-than the result (``|beta|`` ~ 300, ``|iK|`` ~ 1e4 at signal-to-noise ~ 100-300), so a
-fixed 1e-8 would fail on rounding alone, for NumPy against NumPy.
+Agreement with NumPy. The check is ``rel diff < MULTIPLE x floor`` (the test suite's rule,
+``tests/reference/rounding.py``: 100), where ``floor`` is how much NumPy disagrees with
+*itself* when the training points are permuted and every number (data, theta, m0, s0) is
+moved by an ulp (the same mathematics, rounded otherwise). At n = 600 that floor is ~4e-8:
+the predictive covariance ``beta^T Q beta - tr(iK Q) + alpha^2 - M^2`` cancels terms ~1e8
+times larger than the result (``|beta|`` ~ 300, ``|iK|`` ~ 1e4 at signal-to-noise ~
+100-300), so a fixed 1e-8 would fail on rounding alone, for NumPy against NumPy.
 
 Variants (rows):
 
@@ -101,8 +102,14 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import models  # noqa: E402
-from benchmarks.timing import CLOCK, best_time, permuted  # noqa: E402
+from benchmarks.timing import CLOCK, best_time  # noqa: E402
 from tests.reference.numpy_rollout import np_expected_return  # noqa: E402
+from tests.reference.rounding import (  # noqa: E402
+    MULTIPLE,
+    noisy_data,
+    permute_data,
+    perturbed,
+)
 from tk_casadi import pairsum  # noqa: E402
 from tk_casadi.gp import fit_gp  # noqa: E402
 from tk_casadi.moments import (  # noqa: E402
@@ -122,8 +129,8 @@ from tk_casadi.rollout import (  # noqa: E402
 from tk_casadi.search import PolicySearch, SearchOptions, SearchWarning  # noqa: E402
 
 HORIZON = 40
-#: permutations of the training points for NumPy's own rounding floor (two gave floors
-#: from < 1e-9 to 8e-9 for the same n = 300 model, too few for a tolerance of 10 x floor)
+#: variants (points permuted, numbers moved by an ulp) for NumPy's own rounding floor (two
+#: permutations gave floors from < 1e-9 to 8e-9 for the same n = 300 model)
 PERMUTATIONS = 6
 N_BASIS = 10
 MAX_ITER = 30
@@ -234,7 +241,7 @@ class Problem:
 
     @property
     def tol(self) -> float:
-        return max(1e-8, 10 * self.floor)
+        return MULTIPLE * self.floor
 
     @property
     def p0(self) -> np.ndarray:
@@ -277,9 +284,10 @@ def measure_numpy(pb: Problem) -> None:
     runs.append(clock() - t)
     floor = 0.0
     for seed in range(PERMUTATIONS):
-        dp = permuted(d, np.random.default_rng(seed).permutation(pb.n))
+        r = np.random.default_rng(seed)
+        dp = noisy_data(permute_data(d, r), r)
         t = clock()
-        Jp, _ = np_expected_return(dp, *args, pb.theta0, pb.m0, pb.s0)
+        Jp, _ = np_expected_return(dp, *args, *perturbed((pb.theta0, pb.m0, pb.s0), r))
         runs.append(clock() - t)
         floor = max(floor, rel(Jp, J))
     v = np.random.default_rng(2).standard_normal(pb.theta0.size)

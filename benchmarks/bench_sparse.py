@@ -35,9 +35,9 @@ wall time and as CPU time. (a) and (b) are CPU times (``time.process_time`` of t
 single-threaded process) unless ``--wall``: on the shared 2-core machine other jobs
 time-slice the benchmark and inflate wall times at random, but not CPU times.
 Before timing, every sparse model's return is checked against the NumPy rollout of
-``tests/reference/numpy_rollout.py`` on the same FITC weights, to 1e-8 or ten times the
-change that reordering or rounding the model makes in the NumPy return itself
-(:func:`rounding_floor`), whichever is larger,
+``tests/reference/numpy_rollout.py`` on the same FITC weights, to ``MULTIPLE`` (100, the
+test suite's rule, ``tests/reference/rounding.py``) times the change that reordering and
+rounding the model makes in the NumPy return itself (:func:`rounding_floor`),
 and the first one's gradient against a central difference of that NumPy return.
 """
 
@@ -59,9 +59,10 @@ import casadi as ca  # noqa: E402
 import numpy as np  # noqa: E402
 
 import models  # noqa: E402
-from benchmarks.timing import CLOCK, best_time, permuted  # noqa: E402
+from benchmarks.timing import CLOCK, best_time  # noqa: E402
 from models.autopilot import Autopilot  # noqa: E402
 from tests.reference.numpy_rollout import np_expected_return  # noqa: E402
+from tests.reference.rounding import MULTIPLE, floor_with_data  # noqa: E402
 from tk_casadi.errors import FitWarning, SearchWarning  # noqa: E402
 from tk_casadi.gp import (  # noqa: E402
     GPFitOptions,
@@ -78,7 +79,7 @@ from tk_casadi.search import PolicySearch, SearchOptions  # noqa: E402
 NOISE_LEVELS = (0.05, 0.10, 0.20, 0.30)  # action noise, fraction of the half range
 N_BASIS = 10
 HYP_POINTS = 300  # PILCO's threshold between the full and the sparse GP
-ROUNDING_PERMUTATIONS = 2  # reorderings of the inducing inputs (rounding_floor)
+ROUNDING_PERMUTATIONS = 3  # variants of the model for its rounding floor (rounding_floor)
 TABLE_HEADER = ("| model | n | M | fit s | err/std | err vs full | build s | (a) J s | (a)/ref "
                 "| (b) J+grad s | (b)/ref | (c) opt s | (c) CPU s | iters | J start -> end |")
 
@@ -105,25 +106,17 @@ class Row:
 def rounding_floor(data: DynamicsData, policy, spec: RolloutSpec, theta, m0, s0,
                    J: float) -> float:
     """Largest relative change of the NumPy return when the inducing inputs are summed in
-    another order, or when the model's numbers and ``theta`` move by a rounding error
-    (relative 2e-16): the rounding noise of the problem itself. The FITC sums cancel large
-    terms (``iK`` holds ``K_mm^-1 - Q^-1``): with M = 100 either change moves the 50-step
-    return by 1e-8 to 3e-8 relative, so a fixed tolerance would flag summation order.
+    another order and the model's numbers, ``theta``, ``m0`` and ``s0`` move by an ulp
+    (:func:`tests.reference.rounding.floor_with_data`): the rounding noise of the problem
+    itself. The FITC sums cancel large terms (``iK`` holds ``K_mm^-1 - Q^-1``): with
+    M = 100 this moves the 50-step return by 1e-8 to 3e-8 relative, so a fixed tolerance
+    would flag summation order.
     """
-    floor = 0.0
-    for seed in range(ROUNDING_PERMUTATIONS):
-        dp = permuted(data, np.random.default_rng(100 + seed).permutation(data.inputs.shape[0]))
-        r = np.random.default_rng(200 + seed)
+    def ret(d, th, m, s):
+        return float(np_expected_return(d, policy, spec, th, m, s)[0])
 
-        def ulp(a, r=r):
-            return a * (1 + 2e-16 * r.standard_normal(np.shape(a)))
-
-        dq = DynamicsData(inputs=ulp(data.inputs), beta=ulp(data.beta), iK=ulp(data.iK),
-                          log_hyp=data.log_hyp)
-        for dd, th in ((dp, theta), (dq, ulp(theta))):
-            Jp, _ = np_expected_return(dd, policy, spec, th, m0, s0)
-            floor = max(floor, abs(Jp - J) / max(abs(J), 1e-300))
-    return floor
+    floor = floor_with_data(ret, data, theta, m0, s0, trials=ROUNDING_PERMUTATIONS)[0]
+    return floor / max(abs(J), 1e-300)
 
 
 def flight_data(plant, spec: RolloutSpec, episodes: int, rng: np.random.Generator):
@@ -269,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             J_np, _ = np_expected_return(data, policy, spec, theta0, m0, s0)
             diff = abs(J - J_np) / max(abs(J_np), 1e-300)
             floor = rounding_floor(data, policy, spec, theta0, m0, s0, J_np)
-            tol = max(1e-8, 10 * floor)
+            tol = MULTIPLE * floor
             row.notes.append(f"return {J:.10g} vs NumPy {J_np:.10g} (rel diff {diff:.1e}; "
                              f"NumPy's own rounding floor {floor:.1e}, tolerance {tol:.1e})")
             if diff > tol:

@@ -12,8 +12,6 @@ import time
 
 import numpy as np
 
-from tk_casadi.rollout import DynamicsData
-
 #: the clock of :func:`best_time`, one slot so that ``--wall`` can replace it
 CLOCK = [time.process_time]
 
@@ -28,9 +26,3 @@ def best_time(fn, repeat: int) -> float:
         best = min(best, clock() - t)
     return best
 
-
-def permuted(data: DynamicsData, p: np.ndarray) -> DynamicsData:
-    """The same model with its training (or inducing) points in the order ``p``: equal in
-    exact arithmetic, so the change it makes in a return is the problem's rounding noise."""
-    return DynamicsData(inputs=data.inputs[p], beta=data.beta[p], iK=data.iK[:, p][:, :, p],
-                        log_hyp=data.log_hyp)

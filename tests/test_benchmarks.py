@@ -41,7 +41,7 @@ def test_bench_gp_small(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "GP benchmark: n = 100" in proc.stdout
     assert "time [ms]" in proc.stdout and "ratio" in proc.stdout
-    assert proc.stdout.count(") ok") == 6 and "FAILED" not in proc.stdout
+    assert proc.stdout.count(") ok") == 8 and "FAILED" not in proc.stdout
     assert "fit_gp, hessian='exact'" in proc.stdout and "IPOPT per iteration" in proc.stdout
 
 
