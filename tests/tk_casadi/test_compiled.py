@@ -26,10 +26,12 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     J = float(build_return_function(data, policy, cartpole_spec(5))(theta, np.zeros(4),
                                                                     0.01 * np.eye(4))[0])
-    J_mx = float(build_return_function(data, policy, cartpole_spec(5), use_kernel=False)(
-        theta, np.zeros(4), 0.01 * np.eye(4))[0])
+    R_mx = build_return_function(data, policy, cartpole_spec(5), use_kernel=False)
+    J_mx = float(R_mx(theta, np.zeros(4), 0.01 * np.eye(4))[0])
 print("WARN", [str(w.message) for w in caught if "CompiledCode" in type(w.message).__name__])
-print("SAME", abs(J - J_mx) <= 1e-9 * abs(J_mx))
+from tests.reference.rounding import MULTIPLE, floor_of
+floor = floor_of(lambda *a: float(R_mx(*a)[0]), theta, np.zeros(4), 0.01 * np.eye(4))[0]
+print("SAME", abs(J - J_mx) <= MULTIPLE * floor)
 from tk_casadi.results import versions
 print("BUILD", versions()["compiled"])
 """
