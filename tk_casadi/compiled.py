@@ -49,7 +49,7 @@ import casadi as ca
 from tk_casadi.errors import CompiledCodeWarning
 
 __all__ = ["MARCH_VARIABLE", "build_description", "build_target", "cache_dir",
-           "compile_flags", "compile_library", "disabled", "load_external"]
+           "compile_flags", "compile_library", "cpu_model", "disabled", "load_external"]
 
 #: The environment variable that sets the build target (gcc's ``-march``; default native).
 MARCH_VARIABLE = "TK_CASADI_MARCH"
@@ -158,6 +158,18 @@ def cache_dir() -> Path:
     """
     root = os.environ.get("TK_CASADI_CACHE") or os.path.join(Path.home(), ".cache", "tk_casadi")
     return Path(root) / "kernels"
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else ``platform.processor()``), or ``""``."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 def _cpu_tag() -> str:

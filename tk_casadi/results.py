@@ -46,21 +46,22 @@ __all__ = [
 
 def versions() -> dict[str, str]:
     """Versions of the packages that shape a result's numbers (tk_casadi, CasADi, NumPy,
-    SciPy) and of Python; the machine (``platform.machine()``) and the build of the
-    compiled routines (``compiled``: ``-march=<target> (<compiler>)`` or ``pure MX``, see
-    :func:`tk_casadi.compiled.build_description`), which decide the rounding."""
+    SciPy) and of Python; the machine (``platform.machine()``), the CPU model and the
+    build of the compiled routines (``compiled``: ``-march=<target> (<compiler>)`` or
+    ``pure MX``, see :func:`tk_casadi.compiled.build_description`), which decide the
+    rounding."""
     import platform
 
     import casadi
     import scipy
 
     from tk_casadi import __version__
-    from tk_casadi.compiled import build_description
+    from tk_casadi.compiled import build_description, cpu_model
 
     return {"tk_casadi": __version__, "casadi": casadi.__version__,
             "numpy": np.__version__, "scipy": scipy.__version__,
             "python": platform.python_version(), "machine": platform.machine(),
-            "compiled": build_description()}
+            "cpu": cpu_model(), "compiled": build_description()}
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -30,7 +30,8 @@ def test_round_trip_keeps_config_hash_versions_and_writes_null_for_nan(tmp_path)
     record = json.loads(text)
     assert record["rewards"] == [1.0, None, None] and record["n"] == 3
     assert record["config"] == CONFIG and record["config_hash"] == config_hash(CONFIG)
-    assert set(record["versions"]) >= {"tk_casadi", "casadi", "numpy", "machine", "compiled"}
+    assert set(record["versions"]) >= {"tk_casadi", "casadi", "numpy", "machine", "cpu",
+                                       "compiled"}
     # the build that rounded the numbers: -march=<target> (compiler) or pure MX
     assert record["versions"]["compiled"].startswith(("-march=", "pure MX"))
     assert load_result(path, CONFIG) == record
