@@ -138,7 +138,12 @@ def _log(what: str, dev: float, floor: float, scale: float) -> None:
     test = os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0]
     with open(path, "a") as fh:
         fh.write(json.dumps({"test": test, "what": what, "deviation": dev, "floor": floor,
-                             "scale": scale, "ratio": dev / floor}) + "\n")
+                             "scale": scale, "ratio": _ratio(dev, floor)}) + "\n")
+
+
+def _ratio(dev: float, floor: float) -> float:
+    """``dev / floor``; a floor is 0 only for outputs that are exactly 0 in every variant."""
+    return dev / floor if floor > 0 else (0.0 if dev == 0 else float("inf"))
 
 
 def assert_within_floor(actual, expected, floor: float, multiple: float = MULTIPLE,
@@ -148,7 +153,7 @@ def assert_within_floor(actual, expected, floor: float, multiple: float = MULTIP
     _log(what, dev, floor, float(np.max(np.abs(np.asarray(expected, float)), initial=0.0)))
     assert np.all(np.isfinite(np.asarray(actual, float))), f"{what}: non-finite {actual}"
     assert dev <= multiple * floor, (
-        f"{what}: off by {dev:.3g}, {dev / floor:.3g} x the rounding floor {floor:.3g} "
+        f"{what}: off by {dev:.3g}, {_ratio(dev, floor):.3g} x the rounding floor {floor:.3g} "
         f"(allowed {multiple:g} x)")
 
 
