@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 
 import numpy as np
 import pytest
@@ -129,3 +130,19 @@ def test_table_files_hold_the_hand_computed_columns(result, tmp_path):
     assert (runs[("qtl", 2)]["L"], runs[("qtl", 2)]["success"]) == ("?", "?")
     report = (tmp_path / "report.md").read_text()
     assert "2x: success when the tip held" in report and "success level 9.23" in report
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_report_files_get_the_mode_of_ordinary_files(result, tmp_path, umask):
+    """The tables and the report honour the umask like the result files (0666 & ~umask):
+    a group-shared study folder gets group-writable reports, a private one private ones."""
+    old = os.umask(umask)
+    try:
+        files = write_outputs(result, LearnerOptions())
+    finally:
+        os.umask(old)
+    want = 0o666 & ~umask
+    assert {"table_md", "table_csv", "runs_csv", "report"} <= set(files)
+    assert {n: oct(p.stat().st_mode & 0o777) for n, p in files.items()} == {
+        n: oct(want) for n in files}
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]

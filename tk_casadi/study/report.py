@@ -25,14 +25,13 @@ from __future__ import annotations
 import csv
 import io
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from tk_casadi.results import versions
+from tk_casadi.results import create_temporary, versions
 from tk_casadi.study.progress import format_seconds
 from tk_casadi.transfer.algorithms import ALGORITHMS
 from tk_casadi.transfer.metrics import wilson_interval
@@ -314,11 +313,17 @@ def plot_curves(result, path) -> None:
 
 
 def _write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    """Write ``text`` to ``path`` atomically, with the mode of an ordinary new file
+    (``0666 & ~umask``, as the result files: :func:`tk_casadi.results.create_temporary`)."""
+    fd, tmp = create_temporary(path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def _settings(result, opts) -> list[str]:
