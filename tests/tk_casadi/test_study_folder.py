@@ -181,8 +181,8 @@ def _copy(made: Path, to: Path) -> Path:
     return to
 
 
-OUTPUTS = {"table.md", "table.csv", "runs.csv", "curves.png", "report.md", "study.log",
-           LOCK_FILE}
+OUTPUTS = {"table.md", "table.csv", "runs.csv", "paired.csv", "paired_summary.csv",
+           "curves.png", "report.md", "study.log", LOCK_FILE}
 
 
 def _state(folder: Path) -> dict[str, bytes]:

@@ -9,6 +9,7 @@ least reward of an episode whose last 10 states hold the tip within 0.1 m).
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
 
@@ -16,8 +17,22 @@ import numpy as np
 import pytest
 
 from tests.tk_casadi.test_study import small_config
+from tk_casadi.errors import DataError
 from tk_casadi.learner import LearnerOptions
-from tk_casadi.study.report import best_cells, read_table_csv, summarise, write_outputs
+from tk_casadi.study.report import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    EXACT_SEEDS,
+    MIN_PAIRED_SEEDS,
+    PairedDifference,
+    best_cells,
+    censored_L,
+    paired_seeds,
+    paired_summary,
+    read_table_csv,
+    summarise,
+    write_outputs,
+)
 from tk_casadi.study.runner import StudyResult
 from tk_casadi.transfer.metrics import rpt
 from tk_casadi.transfer.runner import TransferRun
@@ -146,3 +161,180 @@ def test_report_files_get_the_mode_of_ordinary_files(result, tmp_path, umask):
     assert {n: oct(p.stat().st_mode & 0o777) for n, p in files.items()} == {
         n: oct(want) for n in files}
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+# ------------------------------------------------------------- paired against PILCO
+#: (algorithm, seed): (rewards, flags); 6 episodes each, so "never" counts as L = 7
+PAIRED = {
+    ("pilco", 0): ([0, 5, 30, 31, 30, 32], [F, F, T_, T_, T_, T_]),      # R 128, L 3
+    ("pilco", 1): ([0, 0, 0, 0, 0, 0], [F] * 6),                         # R 0, never
+    ("pilco", 2): ([0, 2, 9, 9, 9, 9], [F] * 6),                         # R 38, never
+    ("pilco", 3): ([0, 10, 20, 30, 30, 30], [F, F, F, T_, T_, T_]),      # R 120, L 4
+    ("pilco", 4): ([0, 1, 1, 1, 1, 1], [F] * 6),                         # R 5, never
+    ("pilco", 5): ([0, 20, 20, 20, 20, 20], [F, T_, T_, T_, T_, T_]),    # R 100, L 2
+    ("pilco", 6): ([1] * 6, [F] * 6),                                    # no TK_laza seed 6
+    ("tk_laza", 0): ([3, 26, 26, 26, 26, 26], [F, T_, T_, T_, T_, T_]),  # R 133, L 2
+    ("tk_laza", 1): ([3, 20, 25, 26, 26, 25], [F, F, T_, T_, T_, T_]),   # R 125, L 3
+    ("tk_laza", 2): ([3, 1, 1, 1, 1, 1], [F] * 6),                       # R 8, never
+    ("tk_laza", 3): ([3, 27, 27, 27, 28, 27], [F, T_, T_, T_, T_, T_]),  # R 139, L 2
+    ("tk_laza", 4): ([3, 10, 20, 30, 31, 40], [F, F, F, T_, F, T_]),     # R 134, L 6
+    ("tk_laza", 5): ([3, 20, 20, 20, 20, 20], None),                     # R 103, L unknown
+    ("tk_laza", 7): ([3] * 6, [F] * 6),                                  # no PILCO seed 7
+    ("qtl", 0): ([1] * 6, [F] * 6),                                      # 3 seeds: too few
+    ("qtl", 1): ([1] * 6, [F] * 6),
+    ("qtl", 2): ([2] * 6, [F] * 5 + [T_]),
+}
+#: by hand: row − PILCO on seeds 0-5 (R) and 0-4 (L, never = 7)
+R_DIFFS = [133 - 128, 125 - 0, 8 - 38, 139 - 120, 134 - 5, 103 - 100]
+L_DIFFS = [2 - 3, 3 - 7, 7 - 7, 2 - 4, 6 - 7]
+
+
+@pytest.fixture
+def paired_result(tmp_path):
+    res = StudyResult(config=small_config(seeds=tuple(range(8)),
+                                          algorithms=("pilco", "tk_laza", "qtl")),
+                      out=tmp_path)
+    res.runs = {}
+    for (a, s), c in PAIRED.items():
+        run = _run(a, s, *c)
+        if (a, s) != ("pilco", 3):     # recorded before rows shared their initial states
+            run.config["initial_state_seed"] = [s, 3]
+        res.runs[("x2", a, s)] = run
+    return res
+
+
+def _brute_sign_flip_p(d) -> float:
+    """Two-sided p of the sign-flip test of a zero mean, by enumerating every flip."""
+    d = np.asarray(d, dtype=float)
+    obs = abs(d.sum())
+    flips = np.array(list(itertools.product((1.0, -1.0), repeat=len(d))))
+    return float(np.mean(np.abs(flips @ d) >= obs * (1 - 1e-12)))
+
+
+def _slow_percentile_interval(d, seed=BOOTSTRAP_SEED, resamples=BOOTSTRAP_RESAMPLES):
+    """The percentile bootstrap by a loop: resample the seeds with replacement (the same
+    draws as the generator gives SciPy: one (resamples, n) integer array), mean of each."""
+    d = np.asarray(d, dtype=float)
+    idx = np.random.default_rng(seed).integers(0, len(d), (resamples, len(d)))
+    means = np.empty(resamples)
+    for b in range(resamples):
+        means[b] = sum(d[i] for i in idx[b]) / len(d)
+    return tuple(np.quantile(means, [0.025, 0.975]))
+
+
+def test_censored_L_counts_never_one_past_the_budget():
+    assert censored_L(_run("pilco", 1, *PAIRED[("pilco", 1)])) == 7
+    assert censored_L(_run("pilco", 3, *PAIRED[("pilco", 3)])) == 4
+    assert censored_L(_run("tk_laza", 5, *PAIRED[("tk_laza", 5)])) is None
+
+
+def test_paired_differences_are_the_hand_computed_ones(paired_result):
+    pairs = paired_seeds(paired_result)
+    laza = [p for p in pairs if p.algorithm == "tk_laza"]
+    assert [p.seed for p in laza] == [0, 1, 2, 3, 4, 5]        # seeds 6, 7: one run only
+    assert [p.R_diff for p in laza] == R_DIFFS
+    assert [p.L_diff for p in laza] == [*L_DIFFS, None]
+    assert [p.common_starts for p in laza] == [T_, T_, T_, F, T_, T_]
+    s = paired_summary(paired_result, pairs)
+    z = s[("x2", "tk_laza")]
+    assert (z["seeds"], z["common_starts"], z["L_unknown"]) == (6, 5, 1)
+    assert z["learned"] == (2, 2, 0, 1)       # both: 0, 3; TK only: 1, 4; neither: 2
+    assert z["R"].mean == pytest.approx(251 / 6, rel=1e-15)
+    assert z["L"].mean == pytest.approx(-8 / 5, rel=1e-15)
+    assert (z["R"].p, z["L"].p) == (pytest.approx(_brute_sign_flip_p(R_DIFFS), abs=1e-12),
+                                    pytest.approx(_brute_sign_flip_p(L_DIFFS), abs=1e-12))
+    # L: only the two all-same-sign flips (times the free sign of the 0) reach |sum| 8
+    assert z["L"].p == pytest.approx(4 / 32, abs=1e-12)
+    assert (z["R"].low, z["R"].high) == pytest.approx(_slow_percentile_interval(R_DIFFS),
+                                                      rel=1e-12)
+    assert (z["L"].low, z["L"].high) == pytest.approx(_slow_percentile_interval(L_DIFFS),
+                                                      rel=1e-12)
+    # L's interval lies below 0 but 5 seeds cannot give p < 0.05: not established
+    assert z["L"].high < 0 and not z["L"].established
+    assert z["L"].verdict() == "not established (interval excludes 0, but p ≥ 0.05)"
+    q = s[("x2", "qtl")]
+    assert q["R"].mean is None and q["R"].diffs == (6 - 128, 6 - 0, 12 - 38)
+    assert q["R"].text() == "too few seeds (3 paired, 5 needed)"
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 8, 11])
+def test_sign_flip_p_is_the_brute_force_enumeration(n):
+    rng = np.random.default_rng(n)
+    for d in (rng.normal(0.3, 1, n), rng.integers(-3, 4, n).astype(float)):
+        got = PairedDifference.of("R", d, np.zeros(n))
+        if n < MIN_PAIRED_SEEDS:
+            assert got.p is None and got.low is None
+        else:
+            assert got.exact and got.p == pytest.approx(_brute_sign_flip_p(d), abs=1e-12)
+
+
+def test_sign_flip_p_is_sampled_beyond_the_exact_limit_and_close():
+    n = EXACT_SEEDS + 1
+    d = np.random.default_rng(5).normal(0.4, 1, n)
+    got = PairedDifference.of("R", d + 10, np.full(n, 10.0))
+    exact = _brute_sign_flip_p(d)
+    se = math.sqrt(exact * (1 - exact) / 2 ** EXACT_SEEDS)
+    assert not got.exact and abs(got.p - exact) < 5 * se + 2 ** -EXACT_SEEDS
+    assert "(sampled)" in got.text()
+
+
+def test_bootstrap_known_cases():
+    # every difference equal: the interval degenerates to that value, p = 2 / 2**n
+    same = PairedDifference.of("R", np.full(10, 7.5), np.full(10, 5.0))
+    assert (same.mean, same.low, same.high) == (2.5, 2.5, 2.5)
+    assert same.p == pytest.approx(2 / 2 ** 10) and same.established
+    assert same.text() == ("+2.5 [95 % CI +2.5, +2.5], 10 seeds, p = 0.002: higher: "
+                           "established (interval excludes 0, p < 0.05)")
+    zero = PairedDifference.of("L", np.full(6, 3), np.full(6, 3))
+    assert (zero.low, zero.high, zero.p) == (0.0, 0.0, 1.0)
+    assert zero.verdict() == "not established (interval includes 0)"
+    # mirrored differences: the same draws give the mirrored interval and the same p
+    d = np.array([4.0, -1.0, 6.5, 2.0, 0.5, 3.0, -2.5])
+    up, down = (PairedDifference.of("L", v, np.zeros(7)) for v in (d, -d))
+    assert (down.low, down.high) == pytest.approx((-up.high, -up.low), rel=1e-12)
+    assert down.p == up.p and down.mean == -up.mean
+    # a symmetric sample: mean 0, every flip pattern has its mirror, p = 1
+    sym = PairedDifference.of("R", np.array([-3.0, -1, 1, 3, -2, 2]), np.zeros(6))
+    assert sym.mean == 0 and sym.p == pytest.approx(1.0) and sym.low < 0 < sym.high
+    # later (L up) is "later", lower R is "lower"
+    late = PairedDifference.of("L", np.arange(10) + 2.0, np.zeros(10))
+    assert late.verdict().startswith("later: established")
+    low = PairedDifference.of("R", np.zeros(10), np.arange(10) + 2.0)
+    assert low.verdict().startswith("lower: established")
+    with pytest.raises(DataError, match="paired R"):
+        PairedDifference.of("R", [1.0, 2.0], [1.0])
+
+
+def test_paired_files_and_report(paired_result, tmp_path):
+    files = write_outputs(paired_result, LearnerOptions())
+    with open(files["paired_csv"], newline="") as fh:
+        rows = {(r["algorithm"], int(r["seed"])): r for r in csv.DictReader(fh)}
+    assert [float(rows[("tk_laza", s)]["R_diff"]) for s in range(6)] == R_DIFFS
+    assert [rows[("tk_laza", s)]["L_diff"] for s in range(6)] == [
+        *map(str, L_DIFFS), ""]
+    r1 = rows[("tk_laza", 1)]
+    assert (r1["L"], r1["L_pilco"], r1["L_censored"], r1["L_pilco_censored"]) == (
+        "3", "", "3", "7")
+    assert (rows[("tk_laza", 5)]["L"], rows[("tk_laza", 3)]["common_initial_states"]) == (
+        "?", "0")
+    assert ("tk_laza", 7) not in rows and ("qtl", 2) in rows
+    with open(files["paired_summary_csv"], newline="") as fh:
+        summ = {(r["algorithm"], r["measure"]): r for r in csv.DictReader(fh)}
+    lz = summ[("tk_laza", "L")]
+    assert (lz["seeds"], float(lz["mean_diff"]), lz["established"], lz["learned_both"],
+            lz["learned_row_only"], lz["L_unknown"]) == ("5", -1.6, "0", "2", "2", "1")
+    assert float(lz["p"]) == pytest.approx(0.125)
+    assert (summ[("qtl", "R")]["mean_diff"], summ[("qtl", "R")]["exact"],
+            summ[("qtl", "R")]["seeds"]) == ("", "", "3")
+    report = (tmp_path / "report.md").read_text()
+    assert "## Paired against PILCO from scratch" in report
+    assert "never = episodes + 1" in report
+    # TK_laza 5 of 6 (PILCO's seed 3 predates common starts), QTL 3 of 3
+    assert "8 of 9 pairs started from the seed's common initial states" in report
+    line = next(x for x in report.splitlines() if x.startswith("| TK_laza | 6 |"))
+    R = PairedDifference.of("R", R_DIFFS, np.zeros(6))
+    assert f"+41.8 [95 % CI {R.low:+.1f}, {R.high:+.1f}], 6 seeds, p = {R.p:.3f}" in line
+    assert "-1.60 [95 % CI" in line and "(L not known on 1 seed, left out)" in line
+    assert line.endswith("| 2 / 2 / 0 / 1 |")
+    assert "| QTL | 3 | too few seeds (3 paired, 5 needed) |" in report
+    assert "R 125.0 (+125.0), L 3 (-4)" in report and "R 0.0, L never" in report

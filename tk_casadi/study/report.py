@@ -14,10 +14,16 @@
 * ``runs.csv``: one row per run (R, P, T, whether P is below the success level and
   whether T settled at a failure, L, wall time, the rewards, the per-episode success
   flags);
+* ``paired.csv``: every row's runs beside PILCO's on the same target and seed (R, L, L
+  censored at the budget, the differences, whether both started from the seed's common
+  initial states); ``paired_summary.csv``: per target, row and measure (R, L) the mean
+  paired difference to PILCO, its 95 % percentile bootstrap interval, the exact sign-flip
+  p-value and the verdict (:class:`PairedDifference`);
 * ``curves.png``: per target, the mean reward per episode of each algorithm (top) and its
   standard deviation over the seeds (bottom), like the paper's Figures 2-4;
 * ``report.md``: every setting, our table, the paper's, both side by side per target, the
-  curves and the wall times.
+  paired comparison with PILCO (per target: the differences with their verdicts, then the
+  per-seed table), the curves and the wall times.
 """
 
 from __future__ import annotations
@@ -31,13 +37,15 @@ from pathlib import Path
 
 import numpy as np
 
+from tk_casadi.errors import DataError
 from tk_casadi.results import create_temporary, versions
 from tk_casadi.study.progress import format_seconds
 from tk_casadi.transfer.algorithms import ALGORITHMS
 from tk_casadi.transfer.metrics import wilson_interval
 from tk_casadi.transfer.report import MARK, MEASURES_NOTE
 
-__all__ = ["Cell", "LearnedCell", "best_cells", "markdown_table", "paper_table",
+__all__ = ["BASELINE", "Cell", "LearnedCell", "PairedDifference", "PairedSeed", "best_cells",
+           "censored_L", "markdown_table", "paired_seeds", "paired_summary", "paper_table",
            "read_table_csv", "side_by_side", "summarise", "write_outputs"]
 
 
@@ -148,6 +156,304 @@ def best_cells(stats: dict, targets, algorithms) -> set:
             v = max(c.fraction for c in cand.values())
             best |= {(t, a, "L") for a, c in cand.items() if c.fraction == v}
     return best
+
+
+#: The comparison row of the paired statistics: PILCO from scratch.
+BASELINE = "pilco"
+#: Bootstrap resamples of each paired interval and the seed of their generator (a fresh
+#: generator per interval, so an interval depends only on its own differences).
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 23
+#: Below this many paired seeds no interval is printed ("too few seeds").
+MIN_PAIRED_SEEDS = 5
+#: The sign-flip test enumerates all 2**n flips up to this many seeds (exact; SciPy takes
+#: 0.35 s at 14 seeds, 1.7 s at 16); beyond, it draws 2**EXACT_SEEDS of them (seeded).
+EXACT_SEEDS = 14
+#: Level of the interval and of the test.
+ALPHA = 0.05
+
+
+def censored_L(run) -> int | None:
+    """L for a paired difference: the run's L, "never" counted as one past the budget
+    (its number of target episodes + 1); None where L is not known (old records)."""
+    if not run.L_known:
+        return None
+    return len(run.success) + 1 if run.L is None else run.L
+
+
+def _mean_difference(x, y, axis=-1):
+    return np.mean(np.asarray(x) - np.asarray(y), axis=axis)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Mean of the per-seed differences (row − PILCO) of one measure, with a percentile
+    bootstrap interval over seeds (:data:`BOOTSTRAP_RESAMPLES`, generator seeded
+    :data:`BOOTSTRAP_SEED`, ``scipy.stats.bootstrap`` with ``paired=True``) and the
+    two-sided p-value of the paired sign-flip test of a zero mean difference
+    (``scipy.stats.permutation_test``, ``permutation_type="samples"``: exact over all
+    ``2**n`` flips for ``n <= EXACT_SEEDS``). ``mean``, ``low``, ``high`` and ``p`` are None
+    below :data:`MIN_PAIRED_SEEDS` seeds.
+
+    ``established`` holds when the interval excludes 0 *and* ``p < ALPHA``; the sign-flip
+    test cannot reach ``p < 0.05`` below 6 seeds (its least two-sided p is ``2 / 2**n``).
+    """
+
+    measure: str
+    diffs: tuple[float, ...]
+    mean: float | None = None
+    low: float | None = None
+    high: float | None = None
+    p: float | None = None
+    exact: bool = True
+
+    @classmethod
+    def of(cls, measure: str, row, base) -> PairedDifference:
+        """From the paired values of the row and of PILCO (same order of seeds)."""
+        x = np.asarray(row, dtype=float)
+        y = np.asarray(base, dtype=float)
+        if x.shape != y.shape or x.ndim != 1:
+            raise DataError(f"paired {measure}: {x.shape} row values against {y.shape} of "
+                            f"{BASELINE}")
+        diffs = tuple(float(v) for v in x - y)
+        n = len(diffs)
+        if n < MIN_PAIRED_SEEDS:
+            return cls(measure, diffs)
+        from scipy import stats
+
+        boot = stats.bootstrap((x, y), _mean_difference, paired=True, vectorized=True,
+                               method="percentile", confidence_level=1 - ALPHA,
+                               n_resamples=BOOTSTRAP_RESAMPLES,
+                               rng=np.random.default_rng(BOOTSTRAP_SEED))
+        test = stats.permutation_test((x, y), _mean_difference, vectorized=True,
+                                      permutation_type="samples", n_resamples=2 ** EXACT_SEEDS,
+                                      alternative="two-sided",
+                                      rng=np.random.default_rng(BOOTSTRAP_SEED))
+        ci = boot.confidence_interval
+        return cls(measure, diffs, float(np.mean(x - y)), float(ci.low), float(ci.high),
+                   float(test.pvalue), n <= EXACT_SEEDS)
+
+    @property
+    def n(self) -> int:
+        return len(self.diffs)
+
+    @property
+    def excludes_zero(self) -> bool:
+        return self.low is not None and (self.low > 0 or self.high < 0)
+
+    @property
+    def established(self) -> bool:
+        return self.excludes_zero and self.p < ALPHA
+
+    def verdict(self) -> str:
+        """What the numbers establish, in words: R higher/lower, L earlier/later."""
+        if self.mean is None:
+            return f"too few seeds ({self.n} paired, {MIN_PAIRED_SEEDS} needed)"
+        if not self.excludes_zero:
+            return "not established (interval includes 0)"
+        if not self.established:
+            return f"not established (interval excludes 0, but p ≥ {ALPHA:g})"
+        up = self.mean > 0
+        word = ("higher" if up else "lower") if self.measure == "R" else (
+            "later" if up else "earlier")
+        return f"{word}: established (interval excludes 0, p < {ALPHA:g})"
+
+    def text(self, digits: int = 1) -> str:
+        """E.g. ``+38.2 [95 % CI +12.1, +61.0], 10 seeds, p = 0.002: higher: established
+        (...)``."""
+        if self.mean is None:
+            return self.verdict()
+        p = ("p < 0.001" if self.p < 0.001 else f"p = {self.p:.3f}") + (
+            "" if self.exact else " (sampled)")
+        return (f"{self.mean:+.{digits}f} [{100 * (1 - ALPHA):g} % CI {self.low:+.{digits}f}, "
+                f"{self.high:+.{digits}f}], {self.n} seeds, {p}: {self.verdict()}")
+
+
+@dataclass(frozen=True)
+class PairedSeed:
+    """One seed of one row beside PILCO's run on that seed and target: R, L censored at
+    the budget (:func:`censored_L`; None for both where either is not known), whether
+    each learned, and whether both started from the seed's common initial states."""
+
+    target: str
+    algorithm: str
+    seed: int
+    R: float
+    R_base: float
+    L: int | None
+    L_base: int | None
+    L_known: bool
+    common_starts: bool
+    learned: bool = False
+    learned_base: bool = False
+
+    @property
+    def R_diff(self) -> float:
+        return self.R - self.R_base
+
+    @property
+    def L_diff(self) -> int | None:
+        return None if self.L is None or self.L_base is None else self.L - self.L_base
+
+
+def _starts(run):
+    return run.config.get("initial_state_seed") if isinstance(run.config, dict) else None
+
+
+def paired_seeds(result) -> list[PairedSeed]:
+    """Every row's runs paired with PILCO's of the same target and seed: only seeds where
+    both runs exist and ran the same number of episodes (R sums the same budget)."""
+    cfg = result.config
+    out = []
+    for t in cfg.targets:
+        for a in cfg.algorithms:
+            if a == BASELINE:
+                continue
+            for s in cfg.seeds:
+                run, base = result.runs.get((t.name, a, s)), result.runs.get(
+                    (t.name, BASELINE, s))
+                if run is None or base is None or len(run.rewards) != len(base.rewards):
+                    continue
+                L, Lb = censored_L(run), censored_L(base)
+                known = L is not None and Lb is not None
+                starts = _starts(run)
+                out.append(PairedSeed(t.name, a, s, float(run.rpt.R), float(base.rpt.R),
+                                      L if known else None, Lb if known else None, known,
+                                      starts is not None and starts == _starts(base),
+                                      known and run.L is not None,
+                                      known and base.L is not None))
+    return out
+
+
+def paired_summary(result, pairs: list[PairedSeed] | None = None) -> dict:
+    """``{(target, algorithm): {"R": PairedDifference, "L": PairedDifference, "seeds": n,
+    "common_starts": k, "L_unknown": u, "learned": (both, row only, PILCO only,
+    neither)}}`` for every row with at least one seed paired with PILCO."""
+    pairs = paired_seeds(result) if pairs is None else pairs
+    out = {}
+    for t in result.config.targets:
+        for a in result.config.algorithms:
+            ps = [p for p in pairs if (p.target, p.algorithm) == (t.name, a)]
+            if not ps:
+                continue
+            lk = [p for p in ps if p.L_known]
+            out[(t.name, a)] = {
+                "R": PairedDifference.of("R", [p.R for p in ps], [p.R_base for p in ps]),
+                "L": PairedDifference.of("L", [p.L for p in lk], [p.L_base for p in lk]),
+                "seeds": len(ps), "common_starts": sum(p.common_starts for p in ps),
+                "L_unknown": len(ps) - len(lk),
+                "learned": (sum(p.learned and p.learned_base for p in lk),
+                            sum(p.learned and not p.learned_base for p in lk),
+                            sum(p.learned_base and not p.learned for p in lk),
+                            sum(not (p.learned or p.learned_base) for p in lk))}
+    return out
+
+
+def _L_text(value: int | None, learned: bool, known: bool) -> str:
+    return "?" if not known else (str(value) if learned else "never")
+
+
+def paired_csv(result, pairs: list[PairedSeed]) -> str:
+    """One row per paired seed: R, L (empty: never, ``?``: not known) and the censored L
+    (:func:`censored_L`) of the row and of PILCO, and their differences."""
+    rows = [["target", "algorithm", "seed", "R", f"R_{BASELINE}", "R_diff", "L",
+             f"L_{BASELINE}", "L_censored", f"L_{BASELINE}_censored", "L_diff",
+             "common_initial_states"]]
+    for p in pairs:
+        raw = ["?", "?"] if not p.L_known else [p.L if p.learned else "",
+                                                 p.L_base if p.learned_base else ""]
+        rows.append([p.target, p.algorithm, p.seed, repr(p.R), repr(p.R_base),
+                     repr(p.R_diff), *raw, "" if p.L is None else p.L,
+                     "" if p.L_base is None else p.L_base,
+                     "" if p.L_diff is None else p.L_diff, int(p.common_starts)])
+    return _csv_text(rows)
+
+
+def paired_summary_csv(result, summary: dict) -> str:
+    """One row per (target, row, measure): the mean paired difference to PILCO, its
+    interval, the sign-flip p-value and the verdict (empty numbers: too few seeds)."""
+    rows = [["target", "algorithm", "measure", "seeds", "mean_diff", "low", "high", "p",
+             "exact", "established", "verdict", "learned_both", "learned_row_only",
+             f"learned_{BASELINE}_only", "learned_neither", "L_unknown",
+             "common_initial_states"]]
+    for (t, a), s in summary.items():
+        for m in ("R", "L"):
+            d = s[m]
+            rows.append([t, a, m, d.n] + ["" if v is None else repr(v)
+                                          for v in (d.mean, d.low, d.high, d.p)]
+                        + ["" if d.p is None else int(d.exact), int(d.established),
+                           d.verdict(), *s["learned"],
+                           s["L_unknown"], s["common_starts"]])
+    return _csv_text(rows)
+
+
+def paired_tables(result, summary: dict, pairs: list[PairedSeed], target) -> list[str]:
+    """Markdown for one target: the paired summary and the per-seed table."""
+    cfg = result.config
+    algos = [a for a in cfg.algorithms if (target.name, a) in summary]
+    if not algos:
+        return [f"No row has a seed paired with {_label(BASELINE)} on this target."]
+    lines = [f"| Row | paired seeds | R − {_label(BASELINE)} | L − {_label(BASELINE)} "
+             "(never = episodes + 1) | learned: both / row only / "
+             f"{_label(BASELINE)} only / neither |", "| --- | --- | --- | --- | --- |"]
+    for a in algos:
+        s = summary[(target.name, a)]
+        k = s["L_unknown"]
+        unknown = f" (L not known on {k} seed{'s' if k > 1 else ''}, left out)" if k else ""
+        lines.append(f"| {_label(a)} | {s['seeds']} | {s['R'].text(1)} | "
+                     f"{s['L'].text(2)}{unknown} | {' / '.join(map(str, s['learned']))} |")
+    mine = [p for p in pairs if p.target == target.name]
+    seeds = sorted({p.seed for p in mine})
+    base = {s: result.runs[(target.name, BASELINE, s)] for s in seeds}
+    lines += ["", "Per seed: R and L, in brackets the difference to "
+              f"{_label(BASELINE)} on the same seed (L: never counted as episodes + 1).", "",
+              "| Row | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+              "| --- |" + " --- |" * len(seeds)]
+    lines.append(f"| {_label(BASELINE)} | " + " | ".join(
+        f"R {base[s].rpt.R:.1f}, L {_L_text(base[s].L, base[s].L is not None, base[s].L_known)}"
+        for s in seeds) + " |")
+    for a in algos:
+        by_seed = {p.seed: p for p in mine if p.algorithm == a}
+        cells = []
+        for s in seeds:
+            p = by_seed.get(s)
+            if p is None:
+                cells.append("-")
+                continue
+            dl = "" if p.L_diff is None else f" ({p.L_diff:+d})"
+            cells.append(f"R {p.R:.1f} ({p.R_diff:+.1f}), "
+                         f"L {_L_text(p.L, p.learned, p.L_known)}{dl}")
+        lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _paired_method(summary: dict) -> list[str]:
+    starts = sum(s["common_starts"] for s in summary.values())
+    seeds = sum(s["seeds"] for s in summary.values())
+    return [
+        f"Every row against {_label(BASELINE)} from scratch, seed by seed: only seeds "
+        f"where both runs exist (with the same number of episodes). The differences are "
+        f"row − {_label(BASELINE)}: a positive R difference is a higher total reward, a "
+        "negative L difference a task learned earlier. For L, a run that never learned "
+        "counts as the number of target episodes + 1 (censored at the budget), so that the "
+        "seeds where one run learned and the other did not stay in the comparison; such a "
+        "difference understates the gap (the run that never learned might have needed "
+        "more), and a seed where neither learned counts 0. Seeds whose L is not known "
+        "(runs recorded before success flags) are left out of L only.",
+        "",
+        f"Interval: 95 % percentile bootstrap over seeds ({BOOTSTRAP_RESAMPLES} "
+        f"resamples of the paired seeds, generator seeded {BOOTSTRAP_SEED}; "
+        "`scipy.stats.bootstrap`, `paired=True`). p: two-sided paired sign-flip test "
+        "of a zero mean difference (`scipy.stats.permutation_test`, "
+        f"`permutation_type='samples'`), exact over all 2^n sign flips up to {EXACT_SEEDS} "
+        f"seeds, from 2^{EXACT_SEEDS} seeded random flips beyond (marked sampled). "
+        f"**Established** means both: the interval excludes 0 and p < {ALPHA:g}; the "
+        "sign-flip test cannot reach that below 6 seeds. Below "
+        f"{MIN_PAIRED_SEEDS} paired seeds no interval is given (too few seeds).",
+        "",
+        f"{starts} of {seeds} pairs started from the seed's common initial states (the "
+        "runs' `initial_state_seed`); the others were recorded before rows shared them.",
+    ]
 
 
 def _label(name: str) -> str:
@@ -393,15 +699,22 @@ def _success_lines(result) -> list[str]:
 
 
 def write_outputs(result, opts) -> dict:
-    """Write ``table.md``, ``table.csv``, ``runs.csv``, ``curves.png`` and ``report.md``
-    into the study folder; return their paths by name."""
+    """Write ``table.md``, ``table.csv``, ``runs.csv``, ``paired.csv`` and
+    ``paired_summary.csv`` (if the study has PILCO and another row), ``curves.png`` and
+    ``report.md`` into the study folder; return their paths by name."""
     out = Path(result.out)
     cfg = result.config
     stats = summarise(result)
     files = {}
     table = markdown_table(result, stats)
-    for name, text in (("table.md", table + "\n"), ("table.csv", table_csv(result, stats)),
-                       ("runs.csv", runs_csv(result))):
+    pairs = paired_seeds(result)
+    paired = paired_summary(result, pairs)
+    texts = [("table.md", table + "\n"), ("table.csv", table_csv(result, stats)),
+             ("runs.csv", runs_csv(result))]
+    if BASELINE in cfg.algorithms and len(cfg.algorithms) > 1:
+        texts += [("paired.csv", paired_csv(result, pairs)),
+                  ("paired_summary.csv", paired_summary_csv(result, paired))]
+    for name, text in texts:
         _write_text(out / name, text)
         files[name.replace(".", "_")] = out / name
     curves = None
@@ -433,6 +746,11 @@ def write_outputs(result, opts) -> dict:
         lines += ["## Ours beside the paper's, per target", ""]
         for t in cfg.targets:
             lines += [f"### {t.label}", "", side_by_side(result, stats, t), ""]
+    if BASELINE in cfg.algorithms and len(cfg.algorithms) > 1:
+        lines += [f"## Paired against {_label(BASELINE)} from scratch", ""]
+        lines += _paired_method(paired) + [""]
+        for t in cfg.targets:
+            lines += [f"### {t.label}", ""] + paired_tables(result, paired, pairs, t) + [""]
     if curves is not None:
         lines += ["## Learning curves", "",
                   "Mean reward per target episode (top) and its standard deviation over "
