@@ -338,3 +338,30 @@ def test_paired_files_and_report(paired_result, tmp_path):
     assert line.endswith("| 2 / 2 / 0 / 1 |")
     assert "| QTL | 3 | too few seeds (3 paired, 5 needed) |" in report
     assert "R 125.0 (+125.0), L 3 (-4)" in report and "R 0.0, L never" in report
+
+
+def test_table_marks_only_established_paired_differences(tmp_path):
+    """TK_laza beats PILCO on every one of 6 seeds (R +127 each, L 2 against never = 7):
+    both established (degenerate interval, p = 2 / 2**6); QTL's R is 6 below PILCO's on
+    every seed (lower), its L ties (never both): not marked."""
+    res = StudyResult(config=small_config(seeds=tuple(range(6)),
+                                          algorithms=("pilco", "tk_laza", "qtl")),
+                      out=tmp_path)
+    curves = {"pilco": ([1] * 6, [F] * 6), "qtl": ([0] * 6, [F] * 6),
+              "tk_laza": ([3, 26, 26, 26, 26, 26], [F, T_, T_, T_, T_, T_])}
+    res.runs = {("x2", a, s): _run(a, s, *c) for a, c in curves.items() for s in range(6)}
+    paired = paired_summary(res)
+    z, q = paired[("x2", "tk_laza")], paired[("x2", "qtl")]
+    assert (z["R"].low, z["R"].high, z["R"].p) == (127.0, 127.0, pytest.approx(1 / 32))
+    assert (z["L"].mean, z["L"].established, q["R"].mean, q["R"].established) == (
+        -5.0, True, -6.0, True)
+    assert not q["L"].established and q["L"].text().endswith("(interval includes 0)")
+    write_outputs(res, LearnerOptions())
+    md = (tmp_path / "table.md").read_text().splitlines()
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+             for line in md[2:]}
+    assert cells["TK_laza"][0] == "**133.00 ± 0.00** (> PILCO)"
+    assert cells["TK_laza"][3] == "**6/6 (0.61-1.00), median 2** (earlier)"
+    assert cells["QTL"][0] == "0.00 ± 0.00 (< PILCO)"
+    assert cells["QTL"][3] == "0/6 (0.00-0.39)" and cells["PILCO"][0] == "6.00 ± 0.00"
+    assert "(> PILCO), (< PILCO) after R" in (tmp_path / "report.md").read_text()

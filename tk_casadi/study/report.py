@@ -44,9 +44,10 @@ from tk_casadi.transfer.algorithms import ALGORITHMS
 from tk_casadi.transfer.metrics import wilson_interval
 from tk_casadi.transfer.report import MARK, MEASURES_NOTE
 
-__all__ = ["BASELINE", "Cell", "LearnedCell", "PairedDifference", "PairedSeed", "best_cells",
-           "censored_L", "markdown_table", "paired_seeds", "paired_summary", "paper_table",
-           "read_table_csv", "side_by_side", "summarise", "write_outputs"]
+__all__ = ["BASELINE", "Cell", "ESTABLISHED_NOTE", "LearnedCell", "PairedDifference",
+           "PairedSeed", "best_cells", "censored_L", "established_mark", "markdown_table",
+           "paired_seeds", "paired_summary", "paper_table", "read_table_csv", "side_by_side",
+           "summarise", "write_outputs"]
 
 
 @dataclass(frozen=True)
@@ -464,10 +465,31 @@ def _reference_label(config) -> str:
     return "LQR autopilot (reference)" if config.reference == "autopilot" else "reference"
 
 
-def markdown_table(result, stats: dict | None = None) -> str:
-    """Our R, P, T in the paper's layout (Markdown)."""
+def established_mark(paired: dict, target: str, algorithm: str, measure: str) -> str:
+    """`` (> PILCO)``, `` (< PILCO)`` (R) or `` (earlier)``, `` (later)`` (L) where the
+    paired difference to PILCO is established (:attr:`PairedDifference.established`),
+    else ``""``."""
+    d = paired.get((target, algorithm), {}).get(measure)
+    if d is None or not d.established:
+        return ""
+    if measure == "R":
+        return f" (> {_label(BASELINE)})" if d.mean > 0 else f" (< {_label(BASELINE)})"
+    return " (later)" if d.mean > 0 else " (earlier)"
+
+
+ESTABLISHED_NOTE = (f"(> {_label(BASELINE)}), (< {_label(BASELINE)}) after R, (earlier), "
+                    f"(later) after L: the paired difference to {_label(BASELINE)} from "
+                    "scratch on the same seeds is established (its 95 % interval "
+                    "excludes 0 and the sign-flip p < 0.05; see the paired comparison); a "
+                    "cell without one is not established or has too few paired seeds")
+
+
+def markdown_table(result, stats: dict | None = None, paired: dict | None = None) -> str:
+    """Our R, P, T and L in the paper's layout (Markdown); R and L marked where their
+    paired difference to PILCO is established (:func:`established_mark`)."""
     cfg = result.config
     stats = summarise(result) if stats is None else stats
+    paired = paired_summary(result) if paired is None else paired
     best = best_cells(stats, [t.name for t in cfg.targets], cfg.algorithms)
     head = "| Algorithm | " + " | ".join(f"{t.label} {m}" for t in cfg.targets
                                          for m in "RPTL") + " |"
@@ -484,7 +506,9 @@ def markdown_table(result, stats: dict | None = None) -> str:
             s = stats.get((t.name, a))
             for m, digits in (("R", 2), ("P", 2), ("T", 1), ("L", 0)):
                 text = "-" if s is None else (s[m].text() if m == "L" else s[m].text(digits))
-                cells.append(f"**{text}**" if (t.name, a, m) in best else text)
+                text = f"**{text}**" if (t.name, a, m) in best else text
+                cells.append(text + ("" if s is None else established_mark(paired, t.name, a,
+                                                                           m)))
         lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -675,6 +699,8 @@ def _settings(result, opts) -> list[str]:
     lines.append("- best in bold: highest mean R and P, lowest mean T among the cells where "
                  "every seed converged and none at a failure, highest fraction of seeds "
                  "learned")
+    if BASELINE in cfg.algorithms and len(cfg.algorithms) > 1:
+        lines.append("- " + ESTABLISHED_NOTE)
     for note in cfg.notes:
         lines.append(f"- {note}")
     return lines
@@ -706,9 +732,9 @@ def write_outputs(result, opts) -> dict:
     cfg = result.config
     stats = summarise(result)
     files = {}
-    table = markdown_table(result, stats)
     pairs = paired_seeds(result)
     paired = paired_summary(result, pairs)
+    table = markdown_table(result, stats, paired)
     texts = [("table.md", table + "\n"), ("table.csv", table_csv(result, stats)),
              ("runs.csv", runs_csv(result))]
     if BASELINE in cfg.algorithms and len(cfg.algorithms) > 1:
