@@ -8,7 +8,8 @@ The study folder::
     source/, source.json          the learned source artefact and its settings (if learned)
     reference/<target>.json       the reference controller's rewards (if any)
     runs/<target>/<algorithm>_seed<k>.json   one result file per run
-    table.md, table.csv, runs.csv, curves.png, report.md   the outputs
+    table.md, table.csv, runs.csv, paired.csv, paired_summary.csv, curves.png, report.md
+                                  the outputs (paired: every row against PILCO, by seed)
 
 Every result file goes through :func:`tk_casadi.results.write_result` (configuration,
 its hash and the versions with the result; temporary file, fsync, rename), **written by
