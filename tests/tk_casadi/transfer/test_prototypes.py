@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.reference.pilco_moments import gp_train_ref, se_ard_entry
 from tk_casadi.errors import DataError
 from tk_casadi.gp import GPFitOptions, fit_gp
 from tk_casadi.transfer.prototypes import fit_source_model, generate_prototypes
@@ -74,26 +75,64 @@ def test_paper_reading_reverts_to_zero_far_from_the_target_data(pair):
     assert _rmse(P) > 0.8 * _rmse_transfer_all(P, YS)
 
 
-def test_prototype_formulas_match_the_algorithm_step_by_step(pair):
-    """Independent recomputation of Algorithm 2 with the returned GPs (both readings)."""
+def _np_mean(X, Y, log_hyp, Xs) -> np.ndarray:
+    """GP posterior mean ``k(x, X) (K + sigma^2 I)^-1 y`` at rows ``Xs``, from the SE-ARD
+    formulas with the loops of :mod:`tests.reference.pilco_moments` (no GPModel)."""
+    _, _, beta = gp_train_ref(X, Y, log_hyp)
+    return np.array([[sum(se_ard_entry(X[i], x, log_hyp[:, a]) * beta[i, a]
+                          for i in range(len(X))) for a in range(Y.shape[1])] for x in Xs])
+
+
+def _difference_start(X, Y) -> np.ndarray:
+    """The f_tau fit's start as documented (``difference_init``): PILCO's (input stds as
+    length-scales, ddof 1, a zero std read as 1), with the signal std raised to the
+    outputs' root mean square and the noise std a tenth of the signal std."""
+    sx, sy = X.std(axis=0, ddof=1), Y.std(axis=0, ddof=1)
+    sx, sy = np.where(sx > 0, sx, 1.0), np.where(sy > 0, sy, 1.0)
+    rms = np.sqrt(np.mean(Y**2, axis=0))
+    log_sig = np.maximum(np.log(sy), np.log(np.where(rms > 0, rms, 1.0)))
+    return np.vstack([np.repeat(np.log(sx)[:, None], Y.shape[1], axis=1), log_sig,
+                      log_sig - np.log(10.0)])
+
+
+def _rounding_floor(*sets) -> float:
+    """10 kappa eps |y| of the worst-conditioned ``(X, Y, log_hyp)`` set: a backward-stable
+    solve's forward error is at most about ``kappa(K + sigma^2 I) eps |y|``. Measured: the
+    prototypes below agree with the library to 2e-12, under a floor of ~1.6e-9; a formula
+    error (a wrong sign, a GP fitted on other rows or from another start) is 1e-4 or more."""
+    worst = 0.0
+    for X, Y, H in sets:
+        Kn, _, _ = gp_train_ref(X, Y, H)
+        worst = max(worst, max(np.linalg.cond(K) for K in Kn) * float(np.abs(Y).max()))
+    return 10 * np.finfo(float).eps * worst
+
+
+def test_prototype_formulas_match_an_independent_recomputation(pair):
+    """Algorithm 2 recomputed from scratch: the rows by brute force, f_target and f_tau
+    fitted here on the data the algorithm prescribes (from the documented starts), every
+    posterior mean from the NumPy formulas at those hyper-parameters. Nothing the function
+    returned is reused; f_source is the model given to it."""
     XS, YS, XT, YT, fs = pair
+    hs = np.array(fs.log_hyp)
+    dist = np.abs(XS[:, None, 0] - XT[None, :, 0]).min(axis=1)
+    idx = np.lexsort((np.arange(len(XS)), -dist))[:12]  # the 12 farthest, farthest first
+    X = XS[idx]
+    ht = fit_gp(XT, YT).log_hyp
+    ms = _np_mean(XS, YS, hs, X)
     for reading in ("paper", "residual"):
         P = generate_prototypes(XS, YS, XT, YT, 12, filter="naive", reading=reading,
                                 f_source=fs)
-        assert P.f_source is fs
-        X = P.inputs
-        if reading == "paper":
-            Yd = fs.predict(X)[0] - P.f_target.predict(X)[0]
-            np.testing.assert_allclose(P.f_tau.targets, Yd, atol=1e-12)
-            np.testing.assert_array_equal(P.f_tau.inputs, X)
-        else:
-            np.testing.assert_allclose(P.f_tau.targets, fs.predict(XT)[0] - YT, atol=1e-12)
-            np.testing.assert_array_equal(P.f_tau.inputs, XT)
-        for i in range(len(X)):  # one row at a time
-            expect = fs.predict(X[i])[0] - P.f_tau.predict(X[i])[0]
-            np.testing.assert_allclose(P.targets[i], expect, atol=1e-9)
-        np.testing.assert_allclose(P.f_target.log_hyp,
-                                   fit_gp(XT, YT).log_hyp, atol=1e-12)
+        np.testing.assert_array_equal(P.source_indices, idx)
+        np.testing.assert_array_equal(P.inputs, X)
+        if reading == "paper":  # f_tau on (X_tau, f_source(X_tau) - f_target(X_tau))
+            Xd, Yd = X, ms - _np_mean(XT, YT, ht, X)
+        else:  # f_tau on the target rows' residuals f_source(X_t) - Y_t
+            Xd, Yd = XT, _np_mean(XS, YS, hs, XT) - YT
+        htau = fit_gp(Xd, Yd, init_log_hyp=_difference_start(Xd, Yd)).log_hyp
+        expect = ms - _np_mean(Xd, Yd, htau, X)
+        tol = _rounding_floor((XS, YS, hs), (XT, YT, ht), (Xd, Yd, htau))
+        assert tol < 1e-8
+        np.testing.assert_allclose(P.targets, expect, rtol=0, atol=tol, err_msg=reading)
 
 
 def test_lazaric_filter_prototypes_are_reproducible(pair):
