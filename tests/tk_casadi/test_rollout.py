@@ -236,6 +236,51 @@ def test_horizon_means_match_monte_carlo():
     assert moved > 0.1  # the check is not about a state that stays put
 
 
+def test_horizon_covariances_match_monte_carlo():
+    """The full state covariance at every step of the horizon, against the sample
+    covariance of trajectories of the process the rollout approximates: GP posterior mean
+    plus its latent noise, and the RBF policy's unsquashed action plus PILCO gp2's
+    ``GP2_JITTER`` variance (which the policy moments add; at this input std it is a
+    visible part of the action's variance). The step function's covariances are those
+    of the return function (its diagonal, exactly).
+
+    Why std 0.005 (measured with N = 1e5 over 25 seeds of the samples): moment matching's
+    error in the covariances grows with the input spread (worst entry at std 0.02: 11-12
+    standard errors at step 5, at 0.01: 3.5-6.5), while at 0.005 the worst of the 50
+    entries over 5 steps is 1.4-3.3 standard errors, the spread of pure Monte-Carlo noise.
+    The covariance grows 100-fold over the horizon, through the propagated and the
+    latent-variance terms alike."""
+    from tests.tk_casadi.rollout_cases import squash_np, unsquashed_action_np
+    from tk_casadi.gp.moment_matching import GP2_JITTER
+
+    model = near_deterministic_model()
+    policy = rbf_policy(4)
+    theta = rbf_theta(policy, 1, target_scale=0.1)
+    H, N = 5, 100_000
+    s0 = 0.005**2 * np.eye(STATE_DIM)
+    data = DynamicsData.from_model(model)
+    _, means, variances = build_return_function(data, policy, cartpole_spec(H))(theta, M0, s0)
+    means, variances = np.array(means), np.array(variances)
+    spec = cartpole_spec(1)
+    step = build_step_function(data, policy, spec)
+    rng = np.random.default_rng(31)
+    X = rng.multivariate_normal(M0, s0, size=N)
+    m, s = M0, s0
+    for t in range(H):
+        m, s, _ = step_numbers(step, m, s, theta)
+        np.testing.assert_array_equal(m, means[:, t])
+        np.testing.assert_array_equal(np.diag(s), variances[:, t])
+        Z = augmented_inputs(spec, X)
+        A = unsquashed_action_np(policy, theta, Z)
+        A = A + np.sqrt(GP2_JITTER) * rng.standard_normal(A.shape)
+        mu, var = model.predict(np.hstack([Z, squash_np(A, policy.u_max, policy.u_offset)]))
+        X = X + mu + np.sqrt(var) * rng.standard_normal(X.shape)
+        assert_mc(m, X, f"mean at step {t + 1}")
+        assert_mc(s, cov_samples(X), f"covariance at step {t + 1}")
+    assert np.abs(s - np.diag(np.diag(s))).max() > 0.1 * np.abs(s).max()  # correlated
+    assert np.abs(s).max() > 50 * s0.max()
+
+
 def test_expected_rewards_and_return_match_monte_carlo():
     """The return is scored at the predicted states x_1..x_H, each E[r(x_t)] agrees with
     the mean reward over sampled trajectories (GP posterior mean plus its latent noise,
