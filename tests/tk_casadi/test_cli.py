@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
+
+import numpy as np
 
 from tk_casadi.cli import main
 
@@ -18,9 +21,31 @@ def test_plants_lists_every_registered_plant(capsys):
 
 
 def test_gp_demo_runs_and_reports_moment_matching(capsys):
+    """The printed numbers say what they should. Bounds measured over seeds 0-11 of the
+    demo (``--episodes 2``): held-out RMSE 0.01-0.26 of the target std, mean |z| 0.38-1.70
+    (0.80 for calibrated Gaussian errors); moment-matched means within 1.8 Monte-Carlo
+    standard errors, variances within 5.3 % of the Monte-Carlo variance (moment matching
+    treats the non-Gaussian (sin, cos) input as Gaussian; the MC error alone is ~1 %)."""
     assert main(["gp-demo", "--episodes", "2"]) == 0
     out = capsys.readouterr().out
-    assert "[4/4] done" in out and "MC" in out
+    assert "[4/4] done" in out
+    # 2 episodes of 40 steps, 80 % of the transitions for training: 64 rows of 6 inputs
+    assert "2 random-action episodes" in out and "on 64 transitions, 6 inputs" in out
+    names = ["x", "x_dot", "theta", "theta_dot"]
+    held = re.findall(r"held-out delta (\S+)\s*: RMSE (\S+) \(target std (\S+)\), "
+                      r"mean \|z\| (\S+)", out)
+    assert [h[0] for h in held] == names
+    for _, rmse, std, z in held:
+        assert float(rmse) < 0.5 * float(std) and 0.3 < float(z) < 2.5, (rmse, std, z)
+    mm = re.findall(r"delta (\S+)\s*: mean\s+(\S+) \(MC\s+(\S+)\), var (\S+) \(MC (\S+)\)",
+                    out)
+    assert [m[0] for m in mm] == names
+    n = int(re.search(r"vs (\d+) Monte-Carlo draws", out).group(1))
+    for _, mean, mc_mean, var, mc_var in mm:
+        mean, mc_mean, var, mc_var = map(float, (mean, mc_mean, var, mc_var))
+        # the standard error of the MC mean is at most sqrt(var / n); 1e-5: print rounding
+        assert abs(mean - mc_mean) <= 5 * np.sqrt(mc_var / n) + 1e-5, (mean, mc_mean)
+        assert abs(var - mc_var) <= 0.1 * mc_var, (var, mc_var)
 
 
 def test_learn_writes_log_and_plot(tmp_path, capsys):
@@ -61,8 +86,10 @@ def test_param_values_are_parsed_by_the_declared_type(tmp_path):
     log = _strict(out)
     assert log["overrides"] == {"episode_steps": 6, "pole_mass": 1.0}
     assert isinstance(log["overrides"]["episode_steps"], int)
-    assert all(e["steps"] == 6 for e in log["episodes"]) if "steps" in log["episodes"][0] \
-        else True
+    # the override reached the episodes: the model of the one controlled episode was fitted
+    # on the random episode's transitions, 6 of them (the plant's default is 40)
+    assert log["plant_info"]["params"]["episode_steps"] == 6
+    assert len(log["model"]["inputs"]) == len(log["model"]["targets"]) == 6
 
 
 def test_parse_params_types_and_messages():

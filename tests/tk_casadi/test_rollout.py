@@ -244,10 +244,11 @@ def test_horizon_covariances_match_monte_carlo():
     visible part of the action's variance). The step function's covariances are those
     of the return function (its diagonal, exactly).
 
-    Why std 0.005 (measured with N = 1e5 over 25 seeds of the samples): moment matching's
-    error in the covariances grows with the input spread (worst entry at std 0.02: 11-12
-    standard errors at step 5, at 0.01: 3.5-6.5), while at 0.005 the worst of the 50
-    entries over 5 steps is 1.4-3.3 standard errors, the spread of pure Monte-Carlo noise.
+    Why std 0.005 (measured with N = 1e5): moment matching's error in the covariances
+    grows with the input spread (the worst entry at std 0.02 is 11-12 standard errors at
+    step 5, at 0.01 3.5-6.5, over 5 sample seeds each), while at 0.005 the worst of the
+    50 entries over 5 steps is 1.7-3.5 standard errors over 25 sample seeds, the spread
+    of pure Monte-Carlo noise.
     The covariance grows 100-fold over the horizon, through the propagated and the
     latent-variance terms alike."""
     from tests.tk_casadi.rollout_cases import squash_np, unsquashed_action_np

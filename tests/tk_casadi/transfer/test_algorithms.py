@@ -95,7 +95,15 @@ def target():
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_every_algorithm_runs_on_the_learner_at_ci_size(name, target, tiny_source):
     run = run_transfer(target, tiny_source, name, episodes=1, seed=3)
-    assert len(run.rewards) == 2 and all(r >= 0 for r in run.rewards)
+    assert len(run.rewards) == 2
+    for reward, rec in zip(run.rewards, run.log.records, strict=True):
+        X, U = rec.states, rec.actions
+        # the episode ran on the target plant: each state is its step from the one before
+        steps = [np.asarray(target.step_function(x, u)).reshape(-1)
+                 for x, u in zip(X[:-1], U, strict=True)]
+        np.testing.assert_array_equal(X[1:], np.array(steps))
+        # and its reward is the target's saturating reward summed over x_1 .. x_T
+        assert reward == pytest.approx(sum(target.reward(x) for x in X[1:]), rel=1e-12)
     first, second = run.episodes
     assert first["kind"] == ("random" if name == "pilco" else "given-policy")
     m, n = tiny_source.m, 8
