@@ -363,4 +363,53 @@ def test_the_catalog_studies_match_the_paper_tables():
     # the learned sources give the paper's m: (random + controlled) x episode steps
     assert (mc.source.random_episodes + mc.source.episodes) * 40 == 400
     assert (heli.source.random_episodes + heli.source.episodes) * 50 == 1500
-    assert summarise  # imported for the report test above
+
+
+# ------------------------------------------------------------------------- summarise
+def test_summarise_gives_each_cell_the_mean_std_and_count_of_the_run_files(local_study):
+    out, res = local_study
+    cfg = res.config
+    stats = summarise(res)
+    assert set(stats) == {("x2", a) for a in cfg.algorithms}
+    for a in cfg.algorithms:
+        recs = [json.loads(run_path(out, "x2", a, s).read_text()) for s in cfg.seeds]
+        cell = stats[("x2", a)]
+        assert cell["seeds"] == len(recs) == 2
+        for m in ("R", "P", "T"):
+            vals = [r[m] for r in recs if r[m] is not None]
+            c = cell[m]
+            assert (c.n, c.nc) == (len(vals), len(recs) - len(vals))
+            if vals:
+                assert c.mean == pytest.approx(np.mean(vals), rel=1e-12)
+                assert c.std == pytest.approx(np.std(vals), rel=1e-12, abs=1e-15)
+            else:
+                assert c.mean is None and c.std is None
+
+
+def test_summarise_counts_unconverged_seeds_and_leaves_out_missing_runs():
+    """A synthetic grid: T of 3, NC and 6 over three seeds; one (target, algorithm) with no
+    run on disk; one seed missing."""
+    from types import SimpleNamespace
+
+    from tk_casadi.transfer.metrics import RPT
+
+    def run(R, P, T):
+        return SimpleNamespace(rpt=RPT(R, P, T))
+
+    cfg = SimpleNamespace(targets=(SimpleNamespace(name="a"), SimpleNamespace(name="b")),
+                          algorithms=("pilco", "qtl"), seeds=(0, 1, 2))
+    runs = {("a", "pilco", 0): run(10.0, 3.0, 3), ("a", "pilco", 1): run(20.0, 5.0, None),
+            ("a", "pilco", 2): run(60.0, 7.0, 6), ("b", "qtl", 1): run(5.0, 1.0, None),
+            ("b", "pilco", 9): run(1.0, 1.0, 1)}  # seed 9 is not in the study
+    stats = summarise(SimpleNamespace(config=cfg, runs=runs))
+    assert set(stats) == {("a", "pilco"), ("b", "qtl")}
+    cell = stats[("a", "pilco")]
+    assert cell["seeds"] == 3
+    assert (cell["R"].mean, cell["R"].n, cell["R"].nc) == (30.0, 3, 0)
+    assert cell["R"].std == pytest.approx(np.sqrt(((10 - 30) ** 2 + 10**2 + 30**2) / 3))
+    assert (cell["P"].mean, cell["P"].std) == (5.0, pytest.approx(np.sqrt(8 / 3)))
+    assert (cell["T"].mean, cell["T"].std, cell["T"].n, cell["T"].nc) == (4.5, 1.5, 2, 1)
+    assert cell["T"].text(1) == "4.5 ± 1.5 (1 NC)"
+    only = stats[("b", "qtl")]
+    assert only["seeds"] == 1 and only["T"].mean is None and only["T"].nc == 1
+    assert only["T"].text() == "NC" and only["R"].text() == "5.00"
