@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import subprocess
@@ -18,6 +19,31 @@ from tk_casadi.viz import plot_learning, plot_trajectory, render_frames, write_v
 
 ROOT = Path(__file__).resolve().parents[2]
 T, H, D = 20, 15, 4
+
+
+@functools.cache
+def egl_missing() -> str | None:
+    """Why MuJoCo cannot open an offscreen EGL context on this machine, None when it can.
+
+    The rendering tests run in fresh processes with ``MUJOCO_GL=egl`` whatever the test
+    session's ``MUJOCO_GL`` (``disable`` in CI and in ``tests/conftest.py``): a machine
+    without a working EGL driver is the one reason to skip them, and it is detected by
+    opening a context, not guessed from an error of the code under test. Once a context
+    opens, any failure to render is a test failure.
+    """
+    probe = ("from mujoco.egl import GLContext\n"
+             "ctx = GLContext(16, 16)\nctx.make_current()\nctx.free()\n")
+    run = subprocess.run([sys.executable, "-c", probe], env=dict(os.environ, MUJOCO_GL="egl"),
+                         capture_output=True, text=True, timeout=300)
+    if run.returncode == 0:
+        return None
+    return (run.stderr.strip().splitlines() or [f"exit status {run.returncode}"])[-1]
+
+
+def need_egl() -> None:
+    why = egl_missing()
+    if why is not None:
+        pytest.skip(f"rendering unavailable: MuJoCo cannot open an EGL context here ({why})")
 
 
 def _record(episode: int, predicted: bool, rng) -> EpisodeRecord:
@@ -101,11 +127,11 @@ def test_rendered_frames_are_not_blank(tmp_path):
         states = np.array([[0.0, 0, 0.0, 0], [0.0, 0, np.pi, 0], [0.5, 0, np.pi / 2, 0]])
         np.save({str(tmp_path / "frames.npy")!r}, np.stack(render_frames(plant, states, 96, 72)))
     """)
+    need_egl()
     env = dict(os.environ, MUJOCO_GL="egl")
     run = subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
-    if run.returncode != 0:
-        pytest.skip(f"no offscreen renderer here: {run.stderr.strip().splitlines()[-1:]}")
+    assert run.returncode == 0, run.stderr[-2000:]
     frames = np.load(tmp_path / "frames.npy")
     assert frames.shape == (3, 72, 96, 3) and frames.dtype == np.uint8
     for f in frames:  # not one flat colour
@@ -117,14 +143,13 @@ def test_rendered_frames_are_not_blank(tmp_path):
 
 def test_learn_video_writes_a_gif_of_the_last_episode(tmp_path):
     """``tk-casadi learn --video`` (MUJOCO_GL unset: the command picks EGL)."""
+    need_egl()
     gif = tmp_path / "run.gif"
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     run = subprocess.run([sys.executable, "-m", "tk_casadi.cli", "learn", "--plant",
                           "cartpole", "--episodes", "1", "--basis", "3", "--horizon", "5",
                           "--max-iter", "2", "--video", str(gif)], env=env, cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
-    if run.returncode != 0 and "MUJOCO_GL" in run.stderr + run.stdout:
-        pytest.skip("no offscreen renderer here")
     assert run.returncode == 0, run.stderr[-2000:]
     from PIL import Image
 
