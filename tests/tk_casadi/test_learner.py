@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -19,6 +19,7 @@ from tk_casadi.learner import (
     run_episode,
     transitions,
 )
+from tk_casadi.plant import Plant, SaturatingReward
 from tk_casadi.rollout import DynamicsData, RolloutSpec
 from tk_casadi.search import SearchOptions
 
@@ -39,9 +40,11 @@ def small_run(plant):
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
 def test_every_search_raises_the_predicted_return(plant, seed):
-    """What holds for every seed (whether a CI-sized run also raises the *real* reward
-    depends on the seed: it did for seed 3 and not for 0, 2, 4): each episode's search
-    ends above the model's return of its starting policy, and the record keeps both."""
+    """What holds for every seed of a CI-sized cart-pole run: each episode's search ends
+    above the model's return of its starting policy, and the record keeps both. (Whether
+    such a run also raises the *real* reward depends on the seed; that the loop learns is
+    tested on :class:`Integrator` below, and on the cart-pole swing-up in
+    ``tests/test_studies.py``, marked slow.)"""
     opts = LearnerOptions(episodes=2, **SMALL)
     log = Learner(plant, opts).run(np.random.default_rng(seed))
     for rec in log.records[1:]:
@@ -51,10 +54,81 @@ def test_every_search_raises_the_predicted_return(plant, seed):
     assert np.isnan(log.records[0].search_initial_return)  # the random episode
 
 
-def test_return_goes_up_in_the_reference_run(small_run):
-    """The module's run (seed 3) also beats the random episode on the real plant."""
-    r = small_run.rewards
-    assert r[-1] > r[0] + 0.5, r
+@dataclass(frozen=True)
+class IntegratorParams:
+    gain: float = 0.2  # position change per step at full action
+
+
+class Integrator:
+    """A task small enough to learn every time, written against the plant protocol only.
+
+    ``x_{t+1} = x_t + 0.2 u_t`` with ``u`` in [-1, 1], from ``x_0 ~ N(-1, 0.1^2)``; the
+    saturating reward (width 0.25) peaks at ``x = 0``, five full steps away. 15-step
+    episodes.
+    """
+
+    name = "integrator"
+    state_names = ("x",)
+    action_names = ("u",)
+    angle_indices = ()
+    dt = 0.1
+    episode_steps = 15
+    state_dim = 1
+    action_dim = 1
+
+    def __init__(self) -> None:
+        self.params = IntegratorParams()
+        self.action_low, self.action_high = np.array([-1.0]), np.array([1.0])
+        self.initial_mean, self.initial_cov = np.array([-1.0]), np.array([[0.1**2]])
+        self.target = np.zeros(1)
+        self.reward_spec = SaturatingReward(C=np.eye(1), width=0.25)
+        self._x = None
+
+    def reset(self, rng, x0=None):
+        self._x = (rng.multivariate_normal(self.initial_mean, self.initial_cov) if x0 is None
+                   else np.asarray(x0, float).reshape(1))
+        return self._x.copy()
+
+    def clip_action(self, u):
+        return np.clip(np.asarray(u, float).reshape(1), self.action_low, self.action_high)
+
+    def step(self, u):
+        self._x = self._x + self.params.gain * self.clip_action(u)
+        return self._x.copy()
+
+    def distance(self, x) -> float:
+        return float(np.abs(np.asarray(x, float) - self.target)[0])
+
+    def reward(self, x) -> float:
+        return float(np.exp(-0.5 * self.distance(x) ** 2 / self.reward_spec.width**2))
+
+
+#: "arrived": the last 5 states of an episode within this distance of the target
+ARRIVED = 0.1
+
+
+def arrived(plant, states) -> float:
+    return max(plant.distance(x) for x in states[-5:])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_loop_learns_a_small_task_for_every_seed(seed):
+    """One random episode, one GP fit, one search of a linear policy (40 IPOPT
+    iterations), one controlled episode: the controlled episode arrives at the target and
+    stays. Measured over seeds 0-99 (``policy="linear"``, these settings): every seed
+    arrives, the worst ends 0.014 from the target (ARRIVED = 0.1), the controlled episode's
+    reward beats the random one's by at least 4.3, and no random episode comes closer than
+    0.25 at its end. (With 15 iterations 8 of 100 seeds fail; with the RBF policy 3 of
+    100.)"""
+    plant = Integrator()
+    assert isinstance(plant, Plant)
+    opts = LearnerOptions(episodes=1, policy="linear", gp=GPFitOptions(max_iter=50),
+                          search=SearchOptions(max_iter=40, max_wall_time=1e9))
+    log = Learner(plant, opts).run(np.random.default_rng(seed))
+    random_episode, controlled = log.records
+    assert arrived(plant, random_episode.states) > 2 * ARRIVED  # the task is not free
+    assert arrived(plant, controlled.states) < ARRIVED, log.rewards
+    assert controlled.reward > random_episode.reward + 2.0, log.rewards
 
 
 def test_records_are_consistent(small_run, plant):
