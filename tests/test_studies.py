@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +22,18 @@ def test_cartpole_swingup_quick_runs_and_resumes(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert first.returncode == 0, first.stderr
     result = json.loads((Path(str(out) + "_quick") / "seed_0.json").read_text())
-    assert len(result["rewards"]) == 2 and all(r >= 0 for r in result["rewards"])
+    assert len(result["rewards"]) == 2
+    import models
+
+    plant = models.load("cartpole")
+    for reward, states, flag in zip(result["rewards"], result["states"],
+                                    result["learned_per_episode"], strict=True):
+        states = np.array(states)
+        assert states.shape == (11, 4)  # --quick: 10-step episodes
+        # the recorded reward is the plant's over the recorded states x_1 .. x_T
+        assert reward == pytest.approx(sum(plant.reward(x) for x in states[1:]), rel=1e-12)
+        # "learned": the tip within 0.1 m over the last second (10 states)
+        assert flag == bool(max(plant.distance(x) for x in states[-10:]) < 0.1)
     assert (Path(str(out) + "_quick") / "curves.png").stat().st_size > 0
     assert "| seed |" in first.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
