@@ -207,3 +207,41 @@ def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(t
     assert result["config"]["seed"] == 0 and len(result["config_hash"]) == 64
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "seed 0: done earlier" in again.stdout
+
+
+@pytest.mark.slow
+def test_the_swing_up_is_learned_by_most_seeds():
+    """The swing-up study's claim at its full settings (the defaults of
+    ``studies/cartpole_swingup.py``: one random and four controlled 4 s episodes, 50 RBFs,
+    horizon 40, 150 IPOPT iterations from the previous and from a random policy, planning
+    std scale 1.5). ``docs/cartpole_swingup.md`` measures 17 successes in 20 seeds (95 %
+    Wilson interval 0.64-0.95). Here seeds 0-3 must give at least 2: with a success rate of
+    0.85 fewer than 2 of 4 happen with probability 1.2 % (at the interval's low end 0.64,
+    14 %); a learner that never learns fails, one that succeeds in 30 % of the seeds passes
+    with probability 0.35. On one machine the runs are reproducible bit for bit, on another
+    CPU only statistically. About 50 s of CPU per seed on two processes; the seeds run in
+    order and stop once two have succeeded.
+
+    The study's 120 s wall-clock limit per search (a search takes ~7 s on a quiet 2-core
+    machine) is lifted: on a loaded machine it binds, and the result would depend on the
+    load (measured: 125-137 s searches at a load average of 17 stopped early).
+    """
+    import models
+    import studies.cartpole_swingup as study
+
+    cfg = study.config_from_args(study.parse_args(["--max-time", "1e9"]))
+    plant = models.load("cartpole")
+    wins = []
+    for seed in range(4):
+        if sum(w[1] for w in wins) >= 2:
+            break  # the verdict is in: the remaining seeds cannot change it
+        r = study.run_seed(seed, cfg)
+        states = [np.array(x) for x in r["states"]]
+        assert len(states) == 5 and all(x.shape == (41, 4) for x in states)
+        # the verdict recomputed from the episodes: 5 episodes of 4 s are the 20 s of
+        # interaction, so a seed succeeds when the tip stays within 0.1 m of the target over
+        # the last second (10 states) of its last episode
+        success = bool(max(plant.distance(x) for x in states[-1][-10:]) < 0.1)
+        assert r["success"] == success, r["seed"]
+        wins.append((seed, success, [round(v, 1) for v in r["rewards"]]))
+    assert sum(w[1] for w in wins) >= 2, wins
