@@ -429,8 +429,8 @@ def test_summarise_counts_unconverged_seeds_and_leaves_out_missing_runs():
 
     from tk_casadi.transfer.metrics import RPT
 
-    def run(R, P, T):
-        return SimpleNamespace(rpt=RPT(R, P, T))
+    def run(R, P, T, L=None):
+        return SimpleNamespace(rpt=RPT(R, P, T), settled_at_failure=False, L=L, L_known=True)
 
     cfg = SimpleNamespace(targets=(SimpleNamespace(name="a"), SimpleNamespace(name="b")),
                           algorithms=("pilco", "qtl"), seeds=(0, 1, 2))
@@ -446,6 +446,7 @@ def test_summarise_counts_unconverged_seeds_and_leaves_out_missing_runs():
     assert (cell["P"].mean, cell["P"].std) == (5.0, pytest.approx(np.sqrt(8 / 3)))
     assert (cell["T"].mean, cell["T"].std, cell["T"].n, cell["T"].nc) == (4.5, 1.5, 2, 1)
     assert cell["T"].text(1) == "4.5 ± 1.5 (1 NC)"
+    assert (cell["L"].learned, cell["L"].known) == (0, 3)
     only = stats[("b", "qtl")]
     assert only["seeds"] == 1 and only["T"].mean is None and only["T"].nc == 1
     assert only["T"].text() == "NC" and only["R"].text() == "5.00"
