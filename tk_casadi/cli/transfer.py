@@ -6,7 +6,8 @@ in :mod:`tk_casadi.transfer` only receives plant objects.
 * ``source`` runs PILCO from scratch on a source plant with iteration budgets only (no
   wall-clock stop) and writes a source artefact; the same seed on the same machine gives
   the same files (their SHA-256 are printed).
-* ``transfer`` runs one registered algorithm on a target plant from a source artefact.
+* ``transfer`` runs one registered algorithm on a target plant from a source artefact
+  (or from several, ``--source A --source B``, with a multi-source algorithm).
 * ``demo`` is the main job: the cart-pole source artefact shipped in the package (pole
   0.5 kg) is transferred to the pole of twice the mass (1.0 kg) with Trapper Keeper and
   learned from scratch by PILCO, in two processes, with per-episode progress, an R/P/T
@@ -105,9 +106,11 @@ def _one_run(job: dict) -> dict:
     from tk_casadi.transfer.artifact import load_source
     from tk_casadi.transfer.runner import run_transfer, target_options
 
-    source = load_source(job["source"])
+    paths = job["source"] if isinstance(job["source"], list) else [job["source"]]
+    sources = [load_source(p) for p in paths]
+    source = sources[0] if len(sources) == 1 else sources
     plant = models.load(job["plant"], **job["params"])
-    opts = target_options(source, job["episodes"], max_iter=job.get("max_iter"))
+    opts = target_options(sources[0], job["episodes"], max_iter=job.get("max_iter"))
     if job.get("horizon") or job.get("episode_steps"):
         import dataclasses
 
@@ -127,13 +130,15 @@ def _cmd_transfer(args) -> int:
 
     params = parse_params(args.param, args.plant)
     check_writable(args.out, args.plot)
-    job = {"source": args.source, "plant": args.plant, "params": params,
-           "algorithm": args.algorithm, "episodes": args.episodes, "seed": args.seed,
+    algorithm = _transfer_algorithm(args.source, args.algorithm)
+    job = {"source": args.source if len(args.source) > 1 else args.source[0],
+           "plant": args.plant, "params": params,
+           "algorithm": algorithm, "episodes": args.episodes, "seed": args.seed,
            "max_iter": args.max_iter, "horizon": args.horizon,
            "episode_steps": args.episode_steps}
     run = TransferRun.from_dict(run_in_processes(_one_run, [job])[0])
     R, P, _ = run.rpt   # measured in the worker on the target task's reward scale
-    print(f"{args.algorithm}: R {R:.1f}  P {P:.2f}  T {t_text([run])}  L {l_value(run)}  "
+    print(f"{algorithm}: R {R:.1f}  P {P:.2f}  T {t_text([run])}  L {l_value(run)}  "
           f"(rewards {', '.join(f'{r:.1f}' for r in run.rewards)}; success level "
           f"{_level(run)})")
     print(MEASURES_NOTE)
@@ -142,11 +147,32 @@ def _cmd_transfer(args) -> int:
         print(f"wrote {path}")
     if args.plot:
         where = ", ".join(f"{k} = {v}" for k, v in params.items())
-        title = f"{args.algorithm} on {args.plant}" + (f" ({where})" if where else "")
+        title = f"{algorithm} on {args.plant}" + (f" ({where})" if where else "")
         path = save_output(lambda p: plot_curves([run], p, title=title),
                            args.plot, "plot")
         print(f"wrote {path}")
     return 0
+
+
+def _transfer_algorithm(paths: list, algorithm: str | None) -> str:
+    """The row ``transfer`` runs for these ``--source`` directories: ``tk_simple`` for one
+    source and the default multi-source row for several unless ``--algorithm`` names one;
+    the sources are loaded (checked) and must share one layout (a one-line error naming
+    the two artefacts otherwise); a single-source row with several sources is refused."""
+    from tk_casadi.errors import OptionError
+    from tk_casadi.transfer.algorithms import MULTI_ROWS, get_algorithm
+    from tk_casadi.transfer.artifact import load_source
+    from tk_casadi.transfer.runner import check_same_layout
+
+    if len(set(paths)) != len(paths):
+        raise OptionError(f"--source names the same artefact twice: {paths}")
+    check_same_layout([load_source(p) for p in paths], names=paths)
+    if algorithm is None:
+        return MULTI_ROWS[0] if len(paths) > 1 else "tk_simple"
+    if len(paths) > 1 and not get_algorithm(algorithm).multi_source:
+        raise OptionError(f"--algorithm {algorithm} takes one --source, got {len(paths)}; "
+                          f"with several sources use one of {', '.join(MULTI_ROWS)}")
+    return algorithm
 
 
 def _level(run) -> str:
@@ -225,11 +251,14 @@ def add_commands(sub) -> dict:
     p.add_argument("--out", required=True, help="artefact directory")
 
     p = sub.add_parser("transfer", help="run one transfer algorithm on a target task")
-    p.add_argument("--source", required=True, help="source artefact directory")
+    p.add_argument("--source", required=True, action="append",
+                   help="source artefact directory; repeat it for several sources (a "
+                        "multi-source algorithm, docs/transfer.md)")
     p.add_argument("--plant", default="cartpole")
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="target parameter, e.g. pole_mass=1.0")
-    p.add_argument("--algorithm", default="tk_simple", choices=list(ALGORITHMS))
+    p.add_argument("--algorithm", default=None, choices=list(ALGORITHMS),
+                   help="default: tk_simple for one source, tk_multi_best_fit for several")
     p.add_argument("--episodes", type=int, default=8,
                    help="controlled target episodes after the first")
     p.add_argument("--seed", type=int, default=0)

@@ -24,9 +24,14 @@ tk_all              real rows + all ``m`` source rows turned into prototypes
 tk_simple           real rows + ``max(m - n_real, 0)`` prototypes, naive filter
 tk_laza             real rows + ``max(m - n_real, 0)`` prototypes, Lazaric's filter
 tk_*_residual       as ``tk_*`` with the residual reading of Algorithm 2
+tk_multi_*          real rows + ``max(m - n_real, 0)`` prototypes from several sources
+                    (:mod:`~tk_casadi.transfer.multi`; ``m`` the smallest source's rows),
+                    Lazaric's filter, residual reading, one row per selection rule
 ==================  ====================================================================
 
-The ``tk_*`` rows use Algorithm 2 as printed (``reading="paper"``).
+The ``tk_*`` rows use Algorithm 2 as printed (``reading="paper"``). Every row but the
+``tk_multi_*`` ones takes one source; those take one or more, and their first target
+episode runs the first source's policy.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from tk_casadi.errors import OptionError
 from tk_casadi.gp import GPFitOptions, GPModel
 from tk_casadi.learner import TrainingData
 from tk_casadi.transfer.filters import lazaric_filter, naive_filter
+from tk_casadi.transfer.multi import generate_prototypes_multi
 from tk_casadi.transfer.prototypes import fit_source_model, generate_prototypes
 
 __all__ = [
@@ -48,9 +54,12 @@ __all__ = [
     "PAPER_ROWS",
     "Algorithm",
     "FilteredSourceSet",
+    "MULTI_ROWS",
+    "MultiPrototypeSet",
     "PrototypeSet",
     "QTLSet",
     "SourceRowsSet",
+    "as_sources",
     "get_algorithm",
     "prototype_count",
 ]
@@ -150,6 +159,58 @@ class PrototypeSet:
         return _stack(inputs, targets, protos.inputs, protos.targets)
 
 
+class MultiPrototypeSet:
+    """Trapper Keeper from several sources: real rows plus ``max(m - n_real, 0)``
+    prototypes drawn by a selection rule (:func:`generate_prototypes_multi`), ``m`` the
+    smallest source's row count (so every rule can fill the set, and the training set
+    is no larger than a single-source row's). Each ``f_source`` is fitted once, on the
+    first call (from its source's hyper-parameters), and reused."""
+
+    def __init__(self, sources, filter: str, rule: str, rng: np.random.Generator,
+                 gp_options: GPFitOptions | None = None, source_log_hyps=None,
+                 scale=None, lazaric_options: dict | None = None) -> None:
+        self.sources = [(np.asarray(X, float), np.asarray(Y, float)) for X, Y in sources]
+        self.filter, self.rule, self.rng = filter, rule, rng
+        self.gp_options, self.scale = gp_options, scale
+        self.source_log_hyps = (list(source_log_hyps) if source_log_hyps is not None
+                                else [None] * len(self.sources))
+        self.lazaric_options = lazaric_options
+        self.f_sources: list[GPModel] | None = None
+        self.history: list[dict] = []  # per call: episode, k, counts, loo_error, seconds
+
+    @property
+    def m(self) -> int:
+        return min(len(X) for X, _ in self.sources)
+
+    def __call__(self, inputs, targets, episode) -> TrainingData:
+        t0 = time.perf_counter()
+        k = prototype_count(self.m, len(inputs))
+        if k == 0:
+            self.history.append({"episode": int(episode), "k": 0, "seconds": 0.0})
+            return TrainingData(inputs, targets)
+        if self.f_sources is None:
+            self.f_sources = [fit_source_model(X, Y, self.gp_options, init_log_hyp=h)
+                              for (X, Y), h in zip(self.sources, self.source_log_hyps,
+                                                   strict=True)]
+        protos = generate_prototypes_multi(self.sources, inputs, targets, k,
+                                           rule=self.rule, filter=self.filter, rng=self.rng,
+                                           gp_options=self.gp_options,
+                                           f_sources=self.f_sources, scale=self.scale,
+                                           lazaric_options=self.lazaric_options)
+        self.history.append({"episode": int(episode), "k": protos.k,
+                             "counts": protos.counts.tolist(),
+                             "loo_error": protos.loo_error.tolist(),
+                             "seconds": time.perf_counter() - t0})
+        return _stack(inputs, targets, protos.inputs, protos.targets)
+
+
+def as_sources(source) -> tuple:
+    """One source artefact or a sequence of them, as a tuple."""
+    if isinstance(source, (list, tuple)):
+        return tuple(source)
+    return (source,)
+
+
 @dataclass(frozen=True)
 class Algorithm:
     """One row of the comparison.
@@ -159,9 +220,11 @@ class Algorithm:
     name : registry key
     label : the paper's name for the row
     source_policy : whether the first target episode runs the source policy
-    kind : ``"pilco"``, ``"qtl"``, ``"source_rows"``, ``"filtered"`` or ``"prototypes"``
+    kind : ``"pilco"``, ``"qtl"``, ``"source_rows"``, ``"filtered"``, ``"prototypes"``
+        or ``"multi"`` (several sources)
     filter : ``"naive"``, ``"lazaric"``, ``"all"`` or None
     reading : ``"paper"``, ``"residual"`` or None
+    rule : the selection rule of a ``"multi"`` row, else None
     """
 
     name: str
@@ -170,11 +233,29 @@ class Algorithm:
     kind: str
     filter: str | None = None
     reading: str | None = None
+    rule: str | None = None
+
+    @property
+    def multi_source(self) -> bool:
+        """Whether the row takes several sources."""
+        return self.kind == "multi"
 
     def training_set(self, source, rng: np.random.Generator,
                      gp_options: GPFitOptions | None = None,
                      scale=None) -> Callable | None:
-        """The Learner hook of this algorithm for a source artefact (None for PILCO)."""
+        """The Learner hook of this algorithm for a source artefact, or for a sequence of
+        them for a multi-source row (None for PILCO). OptionError when a single-source
+        row is given several sources."""
+        sources = as_sources(source)
+        if self.kind == "multi":
+            return MultiPrototypeSet([(s.inputs, s.targets) for s in sources], self.filter,
+                                     self.rule, rng, gp_options=gp_options,
+                                     source_log_hyps=[s.log_hyp for s in sources],
+                                     scale=scale)
+        if len(sources) != 1:
+            raise OptionError(f"algorithm {self.name!r} takes one source, got "
+                              f"{len(sources)}; the multi-source rows are {list(MULTI_ROWS)}")
+        source = sources[0]
         if self.kind == "pilco":
             return None
         if self.kind == "qtl":
@@ -203,10 +284,18 @@ _ROWS = [
               "residual"),
     Algorithm("tk_laza_residual", "TK_laza (residual)", True, "prototypes", "lazaric",
               "residual"),
+    Algorithm("tk_multi_proportional", "TK multi (proportional)", True, "multi", "lazaric",
+              "residual", "proportional"),
+    Algorithm("tk_multi_certainty", "TK multi (certainty)", True, "multi", "lazaric",
+              "residual", "certainty"),
+    Algorithm("tk_multi_best_fit", "TK multi (best fit)", True, "multi", "lazaric",
+              "residual", "best_fit"),
 ]
 
 #: every algorithm by name, in table order
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in _ROWS}
+#: the rows that take several sources; the first is the default one (``DEFAULT_RULE``)
+MULTI_ROWS = ("tk_multi_best_fit", "tk_multi_proportional", "tk_multi_certainty")
 #: the eight rows of the paper's Table 1
 PAPER_ROWS = ("pilco", "qtl", "transfer_all", "simple_filter", "lazaric_filter", "tk_all",
               "tk_simple", "tk_laza")

@@ -32,7 +32,8 @@ from tk_casadi.errors import DataError, OptionError, OptionTypeError
 from tk_casadi.gp import GPFitOptions, GPModel, fit_gp, initial_log_hyp
 from tk_casadi.transfer.filters import check_count, check_pair, lazaric_filter, naive_filter
 
-__all__ = ["FILTERS", "READINGS", "Prototypes", "fit_source_model", "generate_prototypes"]
+__all__ = ["FILTERS", "READINGS", "Prototypes", "fit_difference_model", "fit_source_model",
+           "generate_prototypes"]
 
 FILTERS = ("naive", "lazaric", "all")
 READINGS = ("paper", "residual")
@@ -99,6 +100,17 @@ def fit_source_model(source_inputs, source_targets, gp_options: GPFitOptions | N
     init_log_hyp : optional (d+2, E) starting point, e.g. the source run's hyper-parameters
     """
     return fit_gp(source_inputs, source_targets, gp_options, init_log_hyp=init_log_hyp)
+
+
+def fit_difference_model(f_source: GPModel, target_inputs: np.ndarray,
+                         target_targets: np.ndarray,
+                         gp_options: GPFitOptions | None = None) -> GPModel:
+    """``f_tau`` of the residual reading: a GP on the target rows' residuals
+    ``f_source(X_t) - Y_t`` (inputs already checked; at least two rows), started from
+    :func:`difference_init`. The prototypes are then ``f_source(X) - f_tau(X)``."""
+    Y_r = _mean(f_source, target_inputs) - target_targets
+    return fit_gp(target_inputs, Y_r, gp_options,
+                  init_log_hyp=difference_init(target_inputs, Y_r))
 
 
 def _mean(model: GPModel, X: np.ndarray) -> np.ndarray:
@@ -186,8 +198,7 @@ def generate_prototypes(source_inputs, source_targets, target_inputs, target_tar
         else:  # hyper-parameters cannot be fitted on one row: take the target model's
             f_tau = GPModel.from_data(X_tau, Y_d, ft.log_hyp)
     else:
-        Y_r = _mean(fs, T) - YT
-        f_tau = fit_gp(T, Y_r, gp_options, init_log_hyp=difference_init(T, Y_r))
+        f_tau = fit_difference_model(fs, T, YT, gp_options)
     Y_tau = ms_tau - _mean(f_tau, X_tau)
     return Prototypes(inputs=X_tau, targets=Y_tau, source_indices=idx, f_source=fs,
                       f_target=ft, f_tau=f_tau, filter=filter, reading=reading)

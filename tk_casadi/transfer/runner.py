@@ -20,12 +20,12 @@ from tk_casadi.plant import success_criterion
 from tk_casadi.results import versions
 from tk_casadi.rollout import RolloutSpec
 from tk_casadi.search import SearchOptions
-from tk_casadi.transfer.algorithms import get_algorithm
+from tk_casadi.transfer.algorithms import as_sources, get_algorithm
 from tk_casadi.transfer.artifact import SourceArtifact
 from tk_casadi.transfer.metrics import RPT, learned_episode, rpt, task_scale
 
-__all__ = ["INITIAL_STATE_STREAM", "TransferRun", "check_compatible", "run_source",
-           "run_transfer", "source_options", "target_options"]
+__all__ = ["INITIAL_STATE_STREAM", "TransferRun", "check_compatible", "check_same_layout",
+           "run_source", "run_transfer", "source_options", "target_options"]
 
 #: a wall-clock budget no search reaches: runs stop on iteration counts only, so that a
 #: run is reproducible from its seed (a wall-time stop depends on the machine's load)
@@ -93,6 +93,35 @@ def check_compatible(plant, source: SourceArtifact, horizon: int | None = None) 
     if problems:
         raise DataError(f"target plant {plant.name!r} does not fit the source artefact of "
                          f"{source.plant_name!r}: " + "; ".join(problems))
+
+
+def _layout(source: SourceArtifact) -> dict:
+    return {"state dimension": source.state_dim, "action dimension": source.action_dim,
+            "angle indices": tuple(source.angle_indices),
+            "model inputs": tuple(source.model_inputs),
+            "input columns": source.input_dim, "output columns": source.output_dim,
+            "action bounds": (tuple(np.round(np.asarray(source.u_max, float), 12)),
+                              tuple(np.round(np.asarray(source.u_offset, float), 12))),
+            "policy": (source.policy_class, source.n_basis, int(source.theta.size))}
+
+
+def check_same_layout(sources, names=None) -> None:
+    """DataError, in one line naming the two artefacts, unless every source has the
+    first's state, action and input layout, action bounds and policy class (what several
+    sources in one run must share). ``names``: how to call each source (its directory);
+    default ``source 0``, ``source 1``, ..."""
+    sources = as_sources(sources)
+    names = list(names) if names is not None else [f"source {i}" for i in range(len(sources))]
+    if len(names) != len(sources):
+        raise DataError(f"{len(names)} names for {len(sources)} sources")
+    first = _layout(sources[0])
+    for name, src in zip(names[1:], sources[1:], strict=True):
+        other = _layout(src)
+        diff = [f"{key} {first[key]} vs {other[key]}" for key in first
+                if first[key] != other[key]]
+        if diff:
+            raise DataError(f"source artefacts {names[0]} and {name} do not have the same "
+                            f"layout: " + "; ".join(diff))
 
 
 def target_options(source: SourceArtifact, episodes: int,
@@ -214,7 +243,10 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     Parameters
     ----------
     plant : the target plant object
-    source : SourceArtifact
+    source : SourceArtifact, or a sequence of them for a multi-source row
+        (:data:`~tk_casadi.transfer.algorithms.MULTI_ROWS`; they must share one layout,
+        :func:`check_same_layout`; the first one's policy runs the first target episode
+        and its settings are the default ``options``)
     algorithm : a name of :data:`~tk_casadi.transfer.algorithms.ALGORITHMS`
     episodes : controlled target episodes after the first one (which runs the source
         policy, or random actions for PILCO): ``episodes + 1`` target episodes in all
@@ -226,13 +258,20 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     scale : column scale of the naive filter (None: the inputs as given)
     """
     algo = get_algorithm(algorithm)
+    sources = as_sources(source)
+    if not sources:
+        raise DataError("run_transfer needs at least one source artefact")
+    if len(sources) > 1 and not algo.multi_source:
+        raise DataError(f"algorithm {algorithm!r} takes one source, got {len(sources)}")
+    check_same_layout(sources)
+    source = sources[0]   # the first source's policy and settings run the target
     opts = options if options is not None else target_options(source, episodes)
     if opts.episodes != episodes:
         opts = dataclasses.replace(opts, episodes=episodes)
     check_compatible(plant, source, horizon=opts.horizon)
     learner_rng = np.random.default_rng(seed)
     hook_rng = np.random.default_rng([seed, 1])
-    hook = algo.training_set(source, hook_rng, gp_options=opts.gp, scale=scale)
+    hook = algo.training_set(sources, hook_rng, gp_options=opts.gp, scale=scale)
     learner = Learner(plant, opts, training_set=hook, on_episode=on_episode)
     theta0 = None
     if algo.source_policy:
@@ -252,6 +291,9 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
         "options": opts.identity(),
         "source": {"plant": source.plant_name, "plant_params": source.plant_params,
                    "seed": source.seed, "m": source.m},
+        **({"sources": [{"plant": s.plant_name, "plant_params": s.plant_params,
+                         "seed": s.seed, "m": s.m} for s in sources]}
+           if algo.multi_source else {}),
         "naive_scale": None if scale is None else np.asarray(scale, float).tolist(),
         "initial_state_seed": [seed, INITIAL_STATE_STREAM],
         "success_criterion": getattr(success_criterion(plant), "description", None),

@@ -31,7 +31,9 @@ def test_registry_names_the_paper_rows_and_the_variants():
     assert {"tk_all_residual", "tk_simple_residual", "tk_laza_residual"} <= set(ALGORITHMS)
     for name, algo in ALGORITHMS.items():
         assert algo.name == name and algo.source_policy == (name != "pilco")
-        if name.startswith("tk_"):
+        if name.startswith("tk_multi_"):  # several sources: the residual reading only
+            assert algo.multi_source and algo.reading == "residual" and algo.rule
+        elif name.startswith("tk_"):
             assert algo.reading == ("residual" if name.endswith("_residual") else "paper")
     with pytest.raises(ValueError, match="registered"):
         get_algorithm("tk_best")

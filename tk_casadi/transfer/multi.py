@@ -1,0 +1,247 @@
+"""Prototypes from several source tasks at once (beyond the paper: its closing next step).
+
+Every source ``s`` keeps its own model pair, in the residual reading of Algorithm 2
+(:mod:`~tk_casadi.transfer.prototypes`):
+
+* ``f_source_s``, a GP on source ``s``'s rows (fitted once per run);
+* ``f_tau_s``, a GP on the target rows' residuals ``f_source_s(X_t) - Y_t`` (refitted
+  whenever the target data grow);
+
+so source ``s`` predicts the target's delta at an input ``x`` as
+``f_source_s(x) - f_tau_s(x)``. A *selection rule* says which source each of the ``k``
+prototypes comes from:
+
+``"proportional"``
+    every source contributes in proportion to its number of rows (largest remainders,
+    ties to the earlier source); each source's filter picks its share among its own rows.
+``"certainty"``
+    the filter picks ``k`` inputs among the pooled rows of all sources; at each, the
+    prototype is that of the source whose ``f_tau`` is most certain there: the smallest
+    predictive variance, summed over the outputs, each divided by the variance of the
+    target rows' deltas in that output (so that no output's units dominate).
+``"best_fit"`` (the default, :data:`DEFAULT_RULE`)
+    all ``k`` prototypes from the one source whose model ``f_source_s - f_tau_s`` predicts
+    the target rows best *held out*: the leave-one-out error of ``f_tau_s`` on the target
+    rows (in closed form, ``beta_i / [K^-1]_ii`` per output, hyper-parameters fixed),
+    normalised per output by the target deltas' std and averaged (the units of the
+    prototype-error study in ``docs/transfer.md``). In-sample errors would not do:
+    ``f_tau_s`` is fitted on those very rows.
+
+Why ``best_fit`` by default: it is the only rule that judges a source by data the source
+model has not seen, so a source that does not fit the target loses to one that does as
+soon as the target rows tell them apart, however many rows or however confident a
+difference model it has; with one source it is exactly the single-source residual row.
+``certainty`` trusts a fitted variance (a statement of each model about itself) and
+``proportional`` always gives a poor source its share. ``docs/transfer.md`` has the
+measurement.
+
+Only the residual reading: in the paper's reading the prototypes are a smoothed
+``f_target`` at source inputs, the same whichever source is used, so there is nothing to
+select.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tk_casadi.errors import DataError, OptionError, OptionTypeError
+from tk_casadi.gp import GPFitOptions, GPModel
+from tk_casadi.transfer.filters import check_count, check_pair, lazaric_filter, naive_filter
+from tk_casadi.transfer.prototypes import fit_difference_model, fit_source_model
+
+__all__ = ["DEFAULT_RULE", "MULTI_FILTERS", "RULES", "MultiPrototypes",
+           "generate_prototypes_multi", "loo_errors", "proportional_shares"]
+
+RULES = ("proportional", "certainty", "best_fit")
+#: the rule of the default multi-source row (see the module docstring for the reason)
+DEFAULT_RULE = "best_fit"
+MULTI_FILTERS = ("naive", "lazaric")
+
+
+@dataclass(frozen=True, eq=False)
+class MultiPrototypes:
+    """Synthetic target transitions made from several sources.
+
+    Attributes
+    ----------
+    inputs : (k, d) the prototypes' inputs (source rows)
+    targets : (k, E) the synthetic state deltas
+    input_source : (k,) int64, the source whose row gives each input
+    input_index : (k,) int64, that row's index in its source
+    value_source : (k,) int64, the source whose model ``f_source - f_tau`` gives each delta
+        (equal to ``input_source`` except under the ``"certainty"`` rule)
+    counts : (S,) int64, prototypes whose delta comes from each source
+    loo_error : (S,) the held-out error of each source's model on the target rows
+        (normalised RMSE, see the module docstring)
+    f_sources, f_taus : tuple of GPModel, one per source
+    rule, filter : str
+    """
+
+    inputs: np.ndarray
+    targets: np.ndarray
+    input_source: np.ndarray
+    input_index: np.ndarray
+    value_source: np.ndarray
+    counts: np.ndarray
+    loo_error: np.ndarray
+    f_sources: tuple
+    f_taus: tuple
+    rule: str
+    filter: str
+
+    @property
+    def k(self) -> int:
+        return int(self.inputs.shape[0])
+
+
+def proportional_shares(k: int, sizes: Sequence[int]) -> np.ndarray:
+    """``k`` split in proportion to ``sizes`` (largest remainders, ties to the earlier)."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    quota = k * sizes / sizes.sum()
+    share = np.floor(quota).astype(np.int64)
+    rest = quota - share
+    order = sorted(range(len(sizes)), key=lambda i: (-rest[i], i))
+    for i in order[: k - int(share.sum())]:
+        share[i] += 1
+    return share
+
+
+def _target_scale(YT: np.ndarray) -> np.ndarray:
+    sd = YT.std(axis=0)
+    return np.where(sd > 0, sd, 1.0)
+
+
+def loo_errors(f_tau: GPModel, scale: np.ndarray) -> float:
+    """Normalised leave-one-out RMSE of ``f_source - f_tau`` on ``f_tau``'s training rows.
+
+    For a GP with fixed hyper-parameters the held-out residual of row ``i`` is
+    ``beta_i / [(K + s^2 I)^-1]_ii``; it is also the held-out error of the prototype
+    model there (``f_source`` is fixed, so only ``f_tau``'s prediction changes).
+    """
+    post = f_tau.posterior
+    E = f_tau.output_dim
+    res = np.stack([post.beta[:, a] / np.diag(post.iK[a]) for a in range(E)], axis=1)
+    return float(np.mean(np.sqrt(np.mean(res**2, axis=0)) / scale))
+
+
+def _pick(filter, X, Y, T, YT, k, rng, scale, lazaric_options) -> np.ndarray:
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
+    if filter == "naive":
+        return naive_filter(X, T, k, scale=scale)
+    return lazaric_filter(X, Y, T, YT, k, rng, **(lazaric_options or {}))
+
+
+def _mean_var(model: GPModel, X: np.ndarray):
+    if X.shape[0] == 0:
+        return np.zeros((0, model.output_dim)), np.zeros((0, model.output_dim))
+    return model.predict(X)
+
+
+def generate_prototypes_multi(sources, target_inputs, target_targets, k: int,
+                              rule: str = DEFAULT_RULE, filter: str = "naive",
+                              rng: np.random.Generator | None = None,
+                              gp_options: GPFitOptions | None = None, *,
+                              f_sources: Sequence[GPModel] | None = None, scale=None,
+                              lazaric_options: dict | None = None) -> MultiPrototypes:
+    """``k`` prototypes for the target task drawn from several sources by a rule.
+
+    Parameters
+    ----------
+    sources : sequence of ``(inputs (m_s, d), targets (m_s, E))`` pairs, at least one
+    target_inputs : (n, d), target_targets : (n, E), n >= 2
+    k : int in ``[0, min_s m_s]`` (every rule can then draw ``k`` rows)
+    rule : ``"proportional"``, ``"certainty"`` or ``"best_fit"`` (module docstring)
+    filter : ``"naive"`` or ``"lazaric"``: how rows are picked within a source (or within
+        the pooled rows, for ``"certainty"``)
+    rng : numpy Generator, required by the Lazaric filter
+    gp_options : GPFitOptions of the ``f_tau`` fits (and of ``f_source`` when not given)
+    f_sources : one GP per source already fitted on its rows (they do not change in a run)
+    scale : column scale of the naive filter (None: the inputs as given)
+    lazaric_options : keyword arguments of :func:`~tk_casadi.transfer.filters.lazaric_filter`
+
+    Returns
+    -------
+    MultiPrototypes
+
+    Raises
+    ------
+    DataError
+        No source, sources or target of different widths (naming the sources), NaN/Inf
+        rows, fewer than two target rows, an ``f_sources`` entry of another shape.
+    OptionError
+        An unknown rule or filter, ``k`` outside ``[0, min m_s]``, a missing ``rng``.
+    Nothing is fitted before all inputs are checked; the arrays passed in are not modified.
+    """
+    if isinstance(sources, (str, bytes)) or not isinstance(sources, Sequence) or not sources:
+        raise DataError("sources must be a non-empty sequence of (inputs, targets) pairs")
+    data = []
+    for s, pair in enumerate(sources):
+        if not isinstance(pair, Sequence) or len(pair) != 2:
+            raise DataError(f"sources[{s}] must be an (inputs, targets) pair")
+        try:
+            S, T, YS, YT = check_pair(pair[0], target_inputs, pair[1], target_targets)
+        except DataError as exc:
+            raise DataError(f"sources[{s}]: {exc}") from None
+        data.append((S, YS))
+    if rule not in RULES:
+        raise OptionError(f"rule must be one of {RULES}, got {rule!r}")
+    if filter not in MULTI_FILTERS:
+        raise OptionError(f"filter must be one of {MULTI_FILTERS}, got {filter!r}")
+    sizes = [S.shape[0] for S, _ in data]
+    k = check_count(k, min(sizes))
+    if T.shape[0] < 2:
+        raise DataError(f"the target set has {T.shape[0]} row; f_tau needs at least 2")
+    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
+        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
+    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
+        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
+    if f_sources is not None:
+        if len(f_sources) != len(data):
+            raise DataError(f"f_sources has {len(f_sources)} models for {len(data)} sources")
+        for s, (fs, (S, YS)) in enumerate(zip(f_sources, data, strict=True)):
+            if fs.input_dim != S.shape[1] or fs.output_dim != YS.shape[1]:
+                raise DataError(f"f_sources[{s}] maps {fs.input_dim} -> {fs.output_dim} "
+                                f"columns; the data have {S.shape[1]} -> {YS.shape[1]}")
+
+    fss = tuple(f_sources) if f_sources is not None else tuple(
+        fit_source_model(S, YS, gp_options) for S, YS in data)
+    ftaus = tuple(fit_difference_model(fs, T, YT, gp_options) for fs in fss)
+    tscale = _target_scale(YT)
+    loo = np.array([loo_errors(ft, tscale) for ft in ftaus])
+
+    if rule == "certainty":
+        pool = np.vstack([S for S, _ in data])
+        pool_y = np.vstack([YS for _, YS in data])
+        origin = np.concatenate([np.full(m, s, dtype=np.int64) for s, m in enumerate(sizes)])
+        offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        idx = _pick(filter, pool, pool_y, T, YT, k, rng, scale, lazaric_options)
+        X = pool[idx]
+        in_src = origin[idx]
+        in_idx = idx - offset[in_src]
+        var = np.stack([(_mean_var(ft, X)[1] / tscale**2).sum(axis=1) for ft in ftaus])
+        val_src = np.argmin(var, axis=0).astype(np.int64)  # ties: the earlier source
+    else:
+        if rule == "proportional":
+            shares = proportional_shares(k, sizes)
+        else:
+            shares = np.zeros(len(data), dtype=np.int64)
+            shares[int(np.argmin(loo))] = k  # ties: the earlier source
+        picks = [_pick(filter, S, YS, T, YT, int(c), rng, scale, lazaric_options)
+                 for (S, YS), c in zip(data, shares, strict=True)]
+        X = np.vstack([data[s][0][p] for s, p in enumerate(picks)]).reshape(-1, T.shape[1])
+        in_src = np.concatenate([np.full(len(p), s, dtype=np.int64)
+                                 for s, p in enumerate(picks)])
+        in_idx = np.concatenate(picks).astype(np.int64)
+        val_src = in_src.copy()
+    Y = np.zeros((len(X), YT.shape[1]))
+    for s in np.unique(val_src):
+        rows = val_src == s
+        Y[rows] = _mean_var(fss[s], X[rows])[0] - _mean_var(ftaus[s], X[rows])[0]
+    counts = np.bincount(val_src, minlength=len(data)).astype(np.int64)
+    return MultiPrototypes(inputs=X, targets=Y, input_source=in_src, input_index=in_idx,
+                           value_source=val_src, counts=counts, loo_error=loo,
+                           f_sources=fss, f_taus=ftaus, rule=rule, filter=filter)
