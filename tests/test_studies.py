@@ -216,3 +216,47 @@ def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(t
     assert result["config"]["seed"] == 0 and len(result["config_hash"]) == 64
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "seed 0: done earlier" in again.stdout
+
+
+def test_multi_source_study_quick_runs_every_row_on_its_sources(tmp_path):
+    """The multi-source study at its --quick size: every row on both targets, each
+    multi-source row on its sources (m = 60 rows of each), tables and report."""
+    from tk_casadi.study.catalog import get_study
+
+    cfg = get_study("multi_source")
+    assert "rows" not in get_study("cartpole").to_dict()   # other studies' hashes unchanged
+    assert cfg.algorithms[0] == "pilco" and len(cfg.algorithms) == 8
+    assert cfg.select(algorithms=["pilco", "tk_multi_best_fit"]).rows[1].sources == (
+        "pole1.0", "pole0.5", "pole0.25")
+    with pytest.raises(ValueError, match="no row"):
+        cfg.select(algorithms=["tk_simple"])
+    out = tmp_path / "multi"
+    cmd = [sys.executable, str(ROOT / "studies" / "multi_source.py"), "--quick", "--out",
+           str(out), "--workers", "2"]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable", PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    runs = list((out / "runs").rglob("*_seed0.json"))
+    assert len(runs) == 2 * 8
+    rec = json.loads((out / "runs" / "pole2" / "tk_multi_best_fit_seed0.json").read_text())
+    assert rec["config"]["row"] == "tk_multi_best_fit" and rec["algorithm"] == "tk_multi_best_fit"
+    assert [s["m"] for s in rec["config"]["source"]["sources"]] == [60, 60, 60]
+    masses = [s["plant_params"]["pole_mass"] for s in rec["transfer_config"]["sources"]]
+    assert masses == [1.0, 0.5, 0.25]
+    single = json.loads((out / "runs" / "pole1.5" / "tk_laza_residual_0.25kg_seed0.json")
+                        .read_text())
+    assert single["transfer_config"]["source"]["plant_params"]["pole_mass"] == 0.25
+    for f in ("table.md", "table.csv", "runs.csv", "curves.png", "report.md"):
+        assert (out / f).stat().st_size > 0
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "reusing 16 finished run(s)" in again.stdout
+
+
+def test_prototype_error_multi_runs_for_one_seed():
+    cmd = [sys.executable, str(ROOT / "studies" / "prototype_error_multi.py"), "--masses",
+           "2.0", "--seeds", "0"]
+    env = dict(os.environ, MUJOCO_GL="disable", PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("| single source ") == 3 and res.stdout.count("| 3 sources") == 3
+    assert "| 2 sources (without 0.25 kg), best_fit |" in res.stdout

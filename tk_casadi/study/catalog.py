@@ -1,4 +1,5 @@
-"""The paper's three studies as configurations: ``cartpole``, ``mountain_car``, ``helicopter``.
+"""The paper's three studies as configurations: ``cartpole``, ``mountain_car``, ``helicopter``,
+and one beyond the paper, ``multi_source`` (several sources at once).
 
 Each is a function ``(quick=False) -> StudyConfig``; ``quick=True`` is the CI size (one
 seed, two learned episodes, ten-step episodes and horizon, a handful of source rows, three
@@ -13,9 +14,16 @@ from __future__ import annotations
 import dataclasses
 
 from tk_casadi.errors import OptionError
-from tk_casadi.study.config import Budgets, LearnedSource, StoredSource, StudyConfig, Target
+from tk_casadi.study.config import (
+    Budgets,
+    LearnedSource,
+    Row,
+    StoredSource,
+    StudyConfig,
+    Target,
+)
 
-__all__ = ["STUDIES", "cartpole", "get_study", "helicopter", "mountain_car"]
+__all__ = ["STUDIES", "cartpole", "get_study", "helicopter", "mountain_car", "multi_source"]
 
 
 def _rows(*triples):
@@ -146,8 +154,49 @@ def helicopter(quick: bool = False) -> StudyConfig:
     return cfg
 
 
+#: the cart-pole source artefacts of the multi-source study: pole mass -> shipped name
+MULTI_SOURCES = {"0.25": "cartpole_source_pole0.25", "0.5": "cartpole_source",
+                 "1.0": "cartpole_source_pole1.0"}
+
+
+def multi_source(quick: bool = False) -> StudyConfig:
+    """Beyond the paper: cart-pole sources at pole 0.25, 0.5 and 1.0 kg, targets 1.5 and
+    2.0 kg; PILCO, the best single-source row from each source, the multi-source rows
+    (one per selection rule) and the default rule without its farthest source."""
+    sources = {f"pole{k}": StoredSource(shipped=v) for k, v in MULTI_SOURCES.items()}
+    order = ("pole1.0", "pole0.5", "pole0.25")   # nearest first: its policy runs first
+    rows = [Row("pilco", "pilco", label="PILCO")]
+    rows += [Row(f"tk_laza_residual_{k}kg", "tk_laza_residual", (f"pole{k}",),
+                 f"TK_laza (residual) from {k} kg") for k in ("0.25", "0.5", "1.0")]
+    rows += [Row(name, name, order, f"TK multi ({rule}), 3 sources")
+             for name, rule in (("tk_multi_best_fit", "best fit"),
+                                ("tk_multi_proportional", "proportional"),
+                                ("tk_multi_certainty", "certainty"))]
+    rows.append(Row("tk_multi_best_fit_without_0.25kg", "tk_multi_best_fit", order[:2],
+                    "TK multi (best fit), without the 0.25 kg source"))
+    cfg = StudyConfig(
+        name="multi_source", plant="cartpole", source=sources["pole0.5"],
+        targets=tuple(Target(f"pole{mass:g}", "cartpole", {"pole_mass": mass},
+                             f"{mass:g} kg") for mass in (1.5, 2.0)),
+        sources=sources, rows=tuple(rows), episodes=8,
+        notes=("sources: three cart-pole artefacts shipped in the package, pole 0.25, 0.5 "
+               "and 1.0 kg, each made by `tk-casadi source --param pole_mass=M --seed 4 "
+               "--episodes 5` (PILCO from scratch, 1 random + 5 controlled 4 s episodes, "
+               "m = 240 rows each); the targets start from the 0.5 kg source's parameters "
+               "and settings (50 RBFs, horizon 40, 100 IPOPT iterations per search)",
+               "single-source rows: TK_laza (residual), the best single-source row of the "
+               "x2 comparison in docs/transfer.md; the multi-source rows use the same "
+               "filter and reading, m = 240 rows in all (prototypes drawn from all sources "
+               "together), and run the 1.0 kg source's policy in their first episode (the "
+               "first source listed)",
+               "the last row leaves out the 0.25 kg source, the farthest from both "
+               "targets: whether adding a poor source makes the default rule worse"))
+    return _quick(cfg, m=60, gp_max_iter=30) if quick else cfg
+
+
 #: the named studies of ``tk-casadi study NAME``
-STUDIES = {"cartpole": cartpole, "mountain_car": mountain_car, "helicopter": helicopter}
+STUDIES = {"cartpole": cartpole, "mountain_car": mountain_car, "helicopter": helicopter,
+           "multi_source": multi_source}
 
 
 def get_study(name: str, quick: bool = False) -> StudyConfig:

@@ -17,7 +17,7 @@ from tk_casadi.errors import OptionError, OptionTypeError
 from tk_casadi.transfer.algorithms import ALGORITHMS, PAPER_ROWS
 from tk_casadi.validation import Fields, check_int
 
-__all__ = ["Budgets", "LearnedSource", "StoredSource", "StudyConfig", "Target",
+__all__ = ["Budgets", "LearnedSource", "Row", "StoredSource", "StudyConfig", "Target",
            "check_plant"]
 
 
@@ -166,6 +166,47 @@ class Target:
             object.__setattr__(self, "label", self.name)
 
 
+def _file_name(value) -> bool:
+    return isinstance(value, str) and value != "" and all(
+        c.isalnum() or c in "._-" for c in value)
+
+
+@dataclass(frozen=True)
+class Row:
+    """A row of a study with several sources: an algorithm on a named set of sources.
+
+    Attributes
+    ----------
+    name : str, the row's name in tables and result files (letters, digits, ``._-``)
+    algorithm : str, a name of :data:`tk_casadi.transfer.algorithms.ALGORITHMS`
+    sources : tuple of str, names in :attr:`StudyConfig.sources` (empty: the study's
+        ``source``); several only for a multi-source algorithm, whose first target
+        episode runs the first one's policy
+    label : str, the row's heading (default ``name``)
+    """
+
+    name: str
+    algorithm: str
+    sources: tuple[str, ...] = ()
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        f = Fields(self)
+        f.require(_file_name(self.name), f"must be a non-empty name of letters, digits and "
+                  f"._-, got {self.name!r}", field="name")
+        f.require(self.algorithm in ALGORITHMS, f"unknown algorithm {self.algorithm!r}; "
+                  f"registered: {list(ALGORITHMS)}", field="algorithm")
+        if isinstance(self.sources, str) or not all(isinstance(x, str) for x in self.sources):
+            raise OptionTypeError(f"{f.qualified('sources')} must be a sequence of source "
+                                  f"names, got {self.sources!r}")
+        object.__setattr__(self, "sources", tuple(self.sources))
+        f.require(len(self.sources) <= 1 or ALGORITHMS[self.algorithm].multi_source,
+                  f"algorithm {self.algorithm!r} takes one source, got {list(self.sources)}",
+                  field="sources")
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
+
+
 @dataclass(frozen=True)
 class Budgets:
     """The target runs' budgets, overriding the source run's settings.
@@ -210,6 +251,11 @@ class StudyConfig:
         as printed (strings; ``"-"`` and ``"NC"`` kept)
     paper_table : str, where ``paper`` comes from (e.g. "Table 1")
     notes : tuple of str, settings chosen where the paper is silent (printed in the report)
+    sources : dict, further named sources, ``{name: StoredSource}`` (a study of several
+        sources; ``source`` stays the one whose parameters the targets start from and
+        whose settings the target runs take)
+    rows : tuple of Row; when given, the study's rows are these (``algorithms`` becomes
+        their names), each an algorithm on its own sources
     """
 
     name: str
@@ -225,9 +271,12 @@ class StudyConfig:
     paper: dict = field(default_factory=dict)
     paper_table: str = ""
     notes: tuple[str, ...] = ()
+    sources: dict = field(default_factory=dict)
+    rows: tuple[Row, ...] = ()
 
     def __post_init__(self) -> None:
         f = Fields(self)
+        self._check_rows(f)
         f.require(isinstance(self.name, str) and self.name != "", "must be a non-empty "
                   f"string, got {self.name!r}", field="name")
         if not isinstance(self.source, (StoredSource, LearnedSource)):
@@ -246,7 +295,8 @@ class StudyConfig:
                   field="targets")
         f.require(len(self.algorithms) > 0, "must name at least one algorithm",
                   field="algorithms")
-        unknown = [a for a in self.algorithms if a not in ALGORITHMS]
+        unknown = [a for a in self.algorithms if a not in ALGORITHMS
+                   and a not in {r.name for r in self.rows}]
         f.require(not unknown, f"has unknown name(s) {unknown}; registered: "
                   f"{list(ALGORITHMS)}", field="algorithms")
         f.require(len(set(self.algorithms)) == len(self.algorithms),
@@ -271,6 +321,34 @@ class StudyConfig:
         for t in self.targets:
             check_plant(t.plant, t.params, f"{f.qualified('targets')}[{t.name!r}]")
 
+    def _check_rows(self, f: Fields) -> None:
+        """Validate ``sources`` and ``rows``; with rows, ``algorithms`` is their names."""
+        if not isinstance(self.sources, Mapping) or not all(
+                _file_name(k) and isinstance(v, StoredSource)
+                for k, v in self.sources.items()):
+            raise OptionTypeError(f"{f.qualified('sources')} must map names (letters, "
+                                  f"digits, ._-) to StoredSource, got {self.sources!r}")
+        object.__setattr__(self, "sources", dict(self.sources))
+        if isinstance(self.rows, (str, bytes)) or not isinstance(self.rows, Sequence) or \
+                not all(isinstance(r, Row) for r in self.rows):
+            raise OptionTypeError(f"{f.qualified('rows')} must be a sequence of Row, got "
+                                  f"{self.rows!r}")
+        object.__setattr__(self, "rows", tuple(self.rows))
+        for r in self.rows:
+            unknown = [n for n in r.sources if n not in self.sources]
+            f.require(not unknown, f"row {r.name!r} names unknown source(s) {unknown}; "
+                      f"sources: {list(self.sources)}", field="rows")
+        if self.rows:
+            object.__setattr__(self, "algorithms", tuple(r.name for r in self.rows))
+
+    def row(self, name: str) -> Row:
+        """The row ``name``: a :class:`Row` of ``rows``, or the algorithm of that name on
+        the study's ``source``."""
+        for r in self.rows:
+            if r.name == name:
+                return r
+        return Row(name, name)
+
     def select(self, seeds: Sequence[int] | None = None,
                algorithms: Sequence[str] | None = None,
                targets: Sequence[str] | None = None) -> StudyConfig:
@@ -280,6 +358,13 @@ class StudyConfig:
             changes["seeds"] = tuple(seeds)
         if algorithms is not None:
             changes["algorithms"] = tuple(algorithms)
+            if self.rows:
+                known = {r.name: r for r in self.rows}
+                unknown = [a for a in algorithms if a not in known]
+                if unknown:
+                    raise OptionError(f"study {self.name!r} has no row(s) {unknown}; its "
+                                      f"rows are {list(known)}")
+                changes["rows"] = tuple(known[a] for a in algorithms)
         if targets is not None:
             by_name = {t.name: t for t in self.targets}
             unknown = [t for t in targets if t not in by_name]
@@ -293,4 +378,7 @@ class StudyConfig:
         """The configuration as plain JSON-able data (the source's kind included)."""
         d = dataclasses.asdict(self)
         d["source"] = {"kind": type(self.source).__name__, **d["source"]}
+        for key in ("sources", "rows"):   # only studies of several sources have them
+            if not d[key]:
+                del d[key]
         return d

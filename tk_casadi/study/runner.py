@@ -59,7 +59,12 @@ from tk_casadi.study.progress import Progress, format_seconds
 from tk_casadi.study.worker import ReferenceJob, RunJob, SourceJob
 from tk_casadi.transfer.artifact import load_source, save_source, shipped_source
 from tk_casadi.transfer.metrics import learned_episode, rpt, task_scale
-from tk_casadi.transfer.runner import INITIAL_STATE_STREAM, TransferRun, target_options
+from tk_casadi.transfer.runner import (
+    INITIAL_STATE_STREAM,
+    TransferRun,
+    check_same_layout,
+    target_options,
+)
 
 __all__ = ["StudyResult", "make_executor", "run_config", "run_path", "run_study",
            "validate_run"]
@@ -456,9 +461,16 @@ def _run_locked(config, out, executor, workers, scheduler, extend, report_only, 
                               "learner_options": source.learner_options,
                               "seed": source.seed, "manifest_sha256": source_id[
                                   "manifest_sha256"]}
+        named = _named_sources(config, source, src_dir)
+        if named:
+            result.source_info["sources"] = {
+                n: {"directory": str(d), "m": a.m, "plant_params": a.plant_params,
+                    "episode_rewards": [float(r) for r in a.episode_rewards],
+                    "manifest_sha256": i["manifest_sha256"]}
+                for n, (a, i, d) in named.items()}
         opts = _target_options(config, source)
         jobs, files = _plan(config, out, source, source_id, opts, channel, result, log,
-                            report_only=report_only)
+                            report_only=report_only, named=named)
         if result.reused:
             log(f"reusing {len(result.reused)} finished run(s) from {out / 'runs'}")
         if jobs and not report_only:
@@ -492,8 +504,26 @@ def _grid_size(config: StudyConfig) -> int:
     return len(config.targets) * len(config.algorithms) * len(config.seeds)
 
 
+def _named_sources(config: StudyConfig, source, src_dir) -> dict:
+    """``{name: (artefact with m rows, identity, directory)}`` of the study's further
+    sources (:attr:`StudyConfig.sources`), checked to share the main source's layout."""
+    named = {}
+    for name, spec in config.sources.items():
+        art, directory = _stored_source(spec)
+        if art.plant_name != config.plant:
+            raise OptionError(f"study {config.name!r} is on plant {config.plant!r} but its "
+                              f"source {name!r} ({directory}) is of {art.plant_name!r}")
+        art = _select_rows(art, config.m)
+        named[name] = (art, {"plant": art.plant_name, "manifest_sha256":
+                             _manifest_sha(directory), "m": art.m}, directory)
+    if named:
+        check_same_layout([source] + [a for a, _, _ in named.values()],
+                          names=[str(src_dir)] + [str(d) for _, _, d in named.values()])
+    return named
+
+
 def _plan(config, out, source, source_id, opts, channel, result, log,
-          report_only: bool = False):
+          report_only: bool = False, named: dict | None = None):
     """Reuse what is valid on disk; return the jobs still to run and, by job key, the
     result file and configuration each one is written with. With ``report_only`` a file
     that is not valid is left in place (and listed in ``result.not_used``)."""
@@ -519,11 +549,18 @@ def _plan(config, out, source, source_id, opts, channel, result, log,
                                          progress=channel))
         for seed in config.seeds:
             for algo in config.algorithms:
-                cfg = run_config(config, target, algo, seed, params, opts, source_id)
+                row = config.row(algo)   # a row name, or an algorithm on the study's source
+                run_source, sid = source, source_id
+                if row.sources:
+                    run_source = tuple(named[n][0] for n in row.sources)
+                    sid = {"sources": [named[n][1] for n in row.sources]}
+                cfg = run_config(config, target, row.algorithm, seed, params, opts, sid)
+                if row.sources:
+                    cfg["row"] = row.name
                 path = run_path(out, target.name, algo, seed)
                 existed = path.exists()
-                rec = load_result(path, cfg, log=log, validate=lambda r, a=algo, s=seed,
-                                  sc=scale: validate_run(r, a, s, config.episodes, sc),
+                rec = load_result(path, cfg, log=log, validate=lambda r, a=row.algorithm,
+                                  s=seed, sc=scale: validate_run(r, a, s, config.episodes, sc),
                                   move_bad=not report_only)
                 key = f"{target.name}/{algo}/seed{seed}"
                 if rec is not None:
@@ -533,10 +570,10 @@ def _plan(config, out, source, source_id, opts, channel, result, log,
                 if existed:
                     (result.not_used if report_only else result.redone).append(key)
                 files[key] = (path, cfg)
-                jobs.append(RunJob(key=key, target=target.name, algorithm=algo, seed=seed,
-                                   episodes=config.episodes, plant=target.plant,
-                                   params=params, options=opts, source=source,
-                                   progress=channel))
+                jobs.append(RunJob(key=key, target=target.name, algorithm=row.algorithm,
+                                   seed=seed, episodes=config.episodes, plant=target.plant,
+                                   params=params, options=opts, source=run_source,
+                                   progress=channel, row=algo))
     # seed-major order: an interrupted study has whole seeds
     order = {s: i for i, s in enumerate(config.seeds)}
     jobs.sort(key=lambda j: -1 if isinstance(j, ReferenceJob) else order[j.seed])
@@ -559,7 +596,7 @@ def _execute(config, executor, jobs, files, result, out, stream, tty) -> None:
                              f"{', '.join(f'{r:.1f}' for r in res['rewards'])}")
             return
         run = _as_run(res)
-        result.runs[(job.target, job.algorithm, job.seed)] = run
+        result.runs[(job.target, job.row or job.algorithm, job.seed)] = run
         result.computed.append(job.key)
         R, P, T = run.rpt
         L = "?" if not run.L_known else ("never" if run.L is None else run.L)

@@ -42,8 +42,10 @@ class RunJob:
     plant : str, registered plant name of the target
     params : dict, the target plant's full parameter set
     options : LearnerOptions of the run
-    source : SourceArtifact (with ``m`` rows already selected)
+    source : SourceArtifact (with ``m`` rows already selected), or a tuple of them for a
+        multi-source row
     progress : (kind, where) of the progress channel, or None
+    row : the study row's name when it is not the algorithm's (a row of several sources)
     """
 
     key: str
@@ -56,6 +58,7 @@ class RunJob:
     options: object
     source: object
     progress: tuple | None = None
+    row: str = ""
 
 
 @dataclass(frozen=True)
