@@ -15,6 +15,8 @@ Errors::
     ├── PlantInputError           (ValueError)        bad state/action given to a plant
     ├── NonFiniteStateError       (FloatingPointError) a plant's state became NaN/Inf
     ├── PhysicsError              (RuntimeError)      the simulator failed; reset() first
+    │   └── EpisodeEndError                           the environment ended the episode
+    ├── SpaceError                (ValueError)        an environment's space does not fit
     ├── UnknownPlantError         (KeyError)          no plant registered under that name
     └── FileError                 (DataError)         a file cannot be used (``path`` names it)
         ├── ArtifactError                             a source artefact cannot be used
@@ -35,6 +37,7 @@ Warnings::
     ├── FitWarning                a GP hyper-parameter fit did not report success
     ├── SearchWarning             a policy search did not report success
     ├── EpisodeWarning            an episode ended early: the plant failed mid-episode
+    ├── InitialStateWarning       initial states drawn from an environment look non-Gaussian
     └── CompiledCodeWarning       compiled code is unavailable (pure MX used instead)
 """
 
@@ -51,6 +54,7 @@ __all__ = [
     "ArtifactMissingError",
     "CompiledCodeWarning",
     "DataError",
+    "EpisodeEndError",
     "EpisodeWarning",
     "ExportChecksumError",
     "ExportError",
@@ -59,6 +63,7 @@ __all__ = [
     "ExportVersionError",
     "FileError",
     "FitWarning",
+    "InitialStateWarning",
     "JitterWarning",
     "NonFiniteStateError",
     "NotPositiveDefiniteError",
@@ -67,6 +72,7 @@ __all__ = [
     "PhysicsError",
     "PlantInputError",
     "SearchWarning",
+    "SpaceError",
     "StudyFolderError",
     "TkCasadiError",
     "TkCasadiWarning",
@@ -108,6 +114,17 @@ class PhysicsError(TkCasadiError, RuntimeError):
     The plant refuses to step again until :meth:`reset` is called, so a loop that catches
     this error cannot record the state the simulator falls back to as real data.
     """
+
+
+class EpisodeEndError(PhysicsError):
+    """The environment ended the episode (Gymnasium's ``terminated`` or ``truncated``)
+    before the learner's last step; the learning loop handles it as a plant failure."""
+
+
+class SpaceError(TkCasadiError, ValueError):
+    """An environment's action or observation space, or an observation it returned, does
+    not fit the plant protocol (a ``Discrete`` or image space, an observation of the wrong
+    shape); the message names the space."""
 
 
 class UnknownPlantError(TkCasadiError, KeyError):
@@ -194,6 +211,11 @@ class SearchWarning(TkCasadiWarning):
 class EpisodeWarning(TkCasadiWarning):
     """An episode ended before its last step because the plant failed (see
     :func:`tk_casadi.learner.run_episode`)."""
+
+
+class InitialStateWarning(TkCasadiWarning):
+    """Initial states estimated from an environment's ``reset`` draws are far from
+    Gaussian (e.g. uniform), which the learner's initial distribution assumes."""
 
 
 class CompiledCodeWarning(TkCasadiWarning):

@@ -221,6 +221,10 @@ class EpisodeRecord:
         means and variances at ``t = 1..H`` for the policy run (None without a search)
     search_trace : list of arrays, the predicted return at every IPOPT iterate of each
         solve of the search (empty without a search)
+    plant_log : dict, what :func:`run_episode` logged beside the rewards: ``end``, why the
+        episode ended early (None if it did not), and whatever the plant's optional
+        ``episode_log()`` reported (a Gymnasium plant: the environment's own rewards
+        ``env_rewards`` per step and their sum ``env_return``)
     """
 
     episode: int
@@ -246,6 +250,7 @@ class EpisodeRecord:
     predicted_means: np.ndarray | None = None
     predicted_variances: np.ndarray | None = None
     search_trace: list[np.ndarray] = field(default_factory=list)
+    plant_log: dict = field(default_factory=dict)
 
     @property
     def plant_failed(self) -> bool:
@@ -313,7 +318,7 @@ class LearningLog:
         keys = ("episode", "kind", "reward", "predicted_return", "search_initial_return",
                 "n_real", "n_prototypes", "fit_seconds", "search_seconds",
                 "interaction_seconds", "search_status", "search_iterations",
-                "search_evaluations", "search_cpu_seconds")
+                "search_evaluations", "search_cpu_seconds", "plant_log")
         return [{k: getattr(r, k) for k in keys} for r in self.records]
 
 
@@ -334,16 +339,22 @@ def transitions(spec: RolloutSpec, states: np.ndarray, actions: np.ndarray):
 
 
 def run_episode(plant: Plant, rng: np.random.Generator, steps: int,
-                controller: Callable[[np.ndarray], np.ndarray]):
+                controller: Callable[[np.ndarray], np.ndarray], log: dict | None = None):
     """Run one episode from a fresh initial state.
 
     An episode in which the plant fails (its state becomes NaN or infinite,
     :class:`~tk_casadi.errors.NonFiniteStateError`, or its simulator stops,
     :class:`~tk_casadi.errors.PhysicsError`: e.g. an aircraft tumbling out of its flight
-    envelope) ends at the failing step, with an :class:`~tk_casadi.errors.EpisodeWarning`:
-    the states and actions before it are returned (the failed step is not data), and the
-    rewards of the failed and the remaining steps are 0, so that the reward array keeps
-    ``steps`` entries and a crash scores as a crash.
+    envelope, or a Gymnasium environment that ends the episode,
+    :class:`~tk_casadi.errors.EpisodeEndError`) ends at the failing step, with an
+    :class:`~tk_casadi.errors.EpisodeWarning`: the states and actions before it are
+    returned (the failed step is not data), and the rewards of the failed and the
+    remaining steps are 0, so that the reward array keeps ``steps`` entries and a crash
+    scores as a crash.
+
+    ``log``, if given, is filled with ``end`` (the failure's message, None if the episode
+    ran to its end) and with what the plant's optional ``episode_log()`` method returns
+    (a JSON-friendly dict, e.g. a Gymnasium environment's own rewards).
 
     Returns
     -------
@@ -352,11 +363,13 @@ def run_episode(plant: Plant, rng: np.random.Generator, steps: int,
     """
     x = plant.reset(rng)
     X, U, R = [x], [], []
+    end = None
     for t in range(steps):
         u = plant.clip_action(controller(x))
         try:
             x = plant.step(u)
         except (NonFiniteStateError, PhysicsError) as exc:
+            end = f"step {t + 1} of {steps}: {exc}"
             warnings.warn(f"{plant.name}: episode ended at step {t + 1} of {steps}: {exc}. "
                           f"The {steps - t} rewards from there on count as 0; the "
                           f"{t} steps before it are kept as data", EpisodeWarning,
@@ -366,6 +379,10 @@ def run_episode(plant: Plant, rng: np.random.Generator, steps: int,
         X.append(x)
         U.append(u)
         R.append(plant.reward(x))
+    if log is not None:
+        extra = getattr(plant, "episode_log", None)
+        log.update(extra() if callable(extra) else {})
+        log["end"] = end
     U = np.array(U, dtype=float).reshape(len(X) - 1, plant.action_dim)
     return np.array(X), U, np.array(R, dtype=float)
 
@@ -542,25 +559,26 @@ class Learner:
             theta = self.initial_theta(rng)
             low, high = plant.action_low, plant.action_high
             for _ in range(o.initial_episodes):
-                t0 = time.perf_counter()
+                t0, plant_log = time.perf_counter(), {}
                 X, U, R = run_episode(plant, rng, self.steps,
-                                      lambda x: rng.uniform(low, high))
+                                      lambda x: rng.uniform(low, high), log=plant_log)
                 self._record(records, episode=len(records), kind="random",
                              reward=float(R.sum()), predicted_return=float("nan"), n_real=0,
                              n_prototypes=0, fit_seconds=0.0, search_seconds=0.0,
                              interaction_seconds=time.perf_counter() - t0, search_status="",
-                             states=X, actions=U, rewards=R)
+                             states=X, actions=U, rewards=R, plant_log=plant_log)
         else:
             theta = np.asarray(theta0, float).reshape(-1)
             if theta.size != self.policy.n_params:
                 raise DataError(f"theta0 must have {self.policy.n_params} entries")
-            t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
+            t0, plant_log = time.perf_counter(), {}
+            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta),
+                                  log=plant_log)
             self._record(records, episode=0, kind="given-policy", reward=float(R.sum()),
                          predicted_return=float("nan"), n_real=0, n_prototypes=0,
                          fit_seconds=0.0, search_seconds=0.0,
                          interaction_seconds=time.perf_counter() - t0, search_status="",
-                         states=X, actions=U, rewards=R)
+                         states=X, actions=U, rewards=R, plant_log=plant_log)
 
         model = None
         log_hyp = None
@@ -595,8 +613,9 @@ class Learner:
             theta = res.theta
             t_search = time.perf_counter() - t0
             _, means, variances = search.return_function(theta, m0, s0)
-            t0 = time.perf_counter()
-            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta))
+            t0, plant_log = time.perf_counter(), {}
+            X, U, R = run_episode(plant, rng, self.steps, self.controller(theta),
+                                  log=plant_log)
             self._record(records, episode=len(records), kind="policy", reward=float(R.sum()),
                          predicted_return=res.expected_return,
                          n_real=n_rows - data.n_prototypes,
@@ -609,7 +628,8 @@ class Learner:
                          search_initial_return=res.initial_return,
                          search_start_returns=res.start_returns,
                          predicted_means=np.array(means).T,
-                         predicted_variances=np.array(variances).T, search_trace=res.trace)
+                         predicted_variances=np.array(variances).T, search_trace=res.trace,
+                         plant_log=plant_log)
         return LearningLog(plant_name=plant.name, records=records, policy=self.policy,
                            theta=theta, model=model, spec=self.spec, options=o,
                            plant_params=getattr(plant, "params", None))

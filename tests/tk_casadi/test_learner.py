@@ -248,6 +248,16 @@ def test_the_learner_goes_on_after_an_episode_that_failed(plant):
     assert all(r.plant_failed for r in log.records)
     assert all(len(r.rewards) == 12 and np.all(r.rewards[8:] == 0) for r in log.records)
     assert np.isfinite(log.records[-1].predicted_return)
+    # why each episode ended is in its record (the plant has no episode_log of its own)
+    assert all(r.plant_log == {"end": f"step 9 of 12: {plant.name}: injected failure"}
+               for r in log.records)
+    assert log.summary()[-1]["plant_log"]["end"].startswith("step 9 of 12")
+
+
+def test_episode_log_is_filled_only_when_asked(plant):
+    log = {"kept": 1}
+    run_episode(plant, np.random.default_rng(0), 3, lambda x: np.array([0.3]), log=log)
+    assert log == {"kept": 1, "end": None}
 
 
 def test_initial_input_distribution_matches_sampling(plant):

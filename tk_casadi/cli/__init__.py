@@ -29,9 +29,14 @@ __all__ = ["main"]
 
 def _cmd_plants(args) -> int:
     import models
+    from tk_casadi.errors import OptionError
 
     for name in models.registered():
-        plant = models.load(name)
+        try:
+            plant = models.load(name)
+        except OptionError as exc:   # e.g. an optional dependency is not installed
+            print(f"{name}: not available: {exc}")
+            continue
         print(f"{name}: state {plant.state_names}, action {plant.action_names} in "
               f"[{plant.action_low}, {plant.action_high}], dt {plant.dt} s, "
               f"{plant.episode_steps} steps")
@@ -109,8 +114,10 @@ def _cmd_learn(args) -> int:
                                                                   max_wall_time=args.max_time))
 
     def show(rec) -> None:
+        env = rec.plant_log.get("env_return")   # a Gymnasium environment's own reward
         print(f"episode {rec.episode:2d} ({rec.kind:12s}) reward {rec.reward:7.3f}  "
-              f"predicted {rec.predicted_return:7.3f}  data {rec.n_real:4d}  "
+              + (f"env reward {env:9.2f}  " if env is not None else "")
+              + f"predicted {rec.predicted_return:7.3f}  data {rec.n_real:4d}  "
               f"fit {rec.fit_seconds:5.1f} s  search {rec.search_seconds:5.1f} s  "
               f"{rec.search_status}", flush=True)
 
