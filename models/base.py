@@ -35,6 +35,7 @@ __all__ = [
     "SaturatingReward",
     "SymbolicPlant",
     "augment_angles",
+    "distance_reward",
     "rk4_step",
 ]
 
@@ -192,6 +193,50 @@ class Plant(abc.ABC):
         A simulator failure must be raised as :class:`~tk_casadi.errors.PhysicsError`
         (naming the state and action), never hidden behind a reset state.
         """
+
+
+def distance_reward(weights, angle_indices: tuple[int, ...], width: float) -> SaturatingReward:
+    """A :class:`SaturatingReward` on a weighted distance of the state to the target.
+
+    ``d^2 = sum_i w_i^2 (x_i - x*_i)^2`` over the non-angle dimensions plus
+    ``sum_j w_j^2 ((sin x_j - sin x*_j)^2 + (cos x_j - cos x*_j)^2)`` over the angles
+    (the chord between the two angles on a circle of radius ``w_j``). A weight 0 leaves
+    its dimension out. For a pendulum of length ``l`` with the angle first, weights
+    ``(l, 0)`` make ``d`` the distance of the tip to the target tip.
+
+    Parameters
+    ----------
+    weights : (D,) array of non-negative weights, at least one positive
+    angle_indices : the plant's angle dimensions
+    width : width ``w`` of ``exp(-d^2 / (2 w^2))``, in the unit of ``d``
+
+    Returns
+    -------
+    SaturatingReward with ``C`` of shape (rows, D + 2A)
+
+    Examples
+    --------
+    >>> r = distance_reward([2.0, 0.0], (0,), 0.5)
+    >>> r.C
+    array([[0., 0., 2., 0.],
+           [0., 0., 0., 2.]])
+    """
+    w = np.asarray(weights, dtype=float).reshape(-1)
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
+        raise PlantInputError(f"reward weights must be finite, >= 0 and not all 0, got {w}")
+    D, angles = w.size, list(angle_indices)
+    if any(not 0 <= i < D for i in angles):
+        raise PlantInputError(f"angle indices {tuple(angles)} do not fit {D} state entries")
+    rows = []
+    for i in range(D):
+        if w[i] == 0:
+            continue
+        cols = [i] if i not in angles else [D + 2 * angles.index(i), D + 2 * angles.index(i) + 1]
+        for c in cols:
+            row = np.zeros(D + 2 * len(angles))
+            row[c] = w[i]
+            rows.append(row)
+    return SaturatingReward(np.array(rows), width)
 
 
 def rk4_step(f: ca.Function, x, u, h: float, substeps: int = 1):

@@ -64,3 +64,12 @@ def test_bench_sparse_quick(tmp_path):
     assert "| FITC 15 | 150 | 15 |" in out and "| full 150 | 150 |" in out
     assert "vs NumPy" in out and "FAILED" not in out
     assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
+
+
+def test_bench_ode_quick(tmp_path):
+    proc = _run(["-m", "benchmarks.bench_ode", "--quick"], tmp_path, 120)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "| rk4, 10 substeps (default) |" in out and "| cvodes, default tolerances |" in out
+    assert "FAILED" not in out
+    assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
