@@ -80,8 +80,12 @@ def _entry(name: str) -> _Entry:
     try:
         return _REGISTRY[name]
     except KeyError:
+        hint = ""
+        if name.startswith("gymnasium:"):
+            hint = ("; other Gymnasium environments: build models.gymnasium.GymnasiumPlant "
+                    "(and register it, see docs/developing.md)")
         raise UnknownPlantError(
-            f"no plant named {name!r}; registered plants: {sorted(_REGISTRY)}"
+            f"no plant named {name!r}; registered plants: {sorted(_REGISTRY)}{hint}"
         ) from None
 
 

@@ -45,7 +45,8 @@ def _rollout(plant: models.Plant, seed: int, n: int) -> np.ndarray:
 #: the parameter each plant's transfer tasks vary (paper section 5)
 TRANSFER_PARAMETER = {"cartpole": "pole_mass", "cartpole_symbolic": "pole_mass",
                       "mountain_car": "engine_power", "quadcopter": "mass",
-                      "helicopter": "mass"}
+                      "helicopter": "mass", "gymnasium:Pendulum-v1": "m",
+                      "pendulum_ode": "m"}
 
 
 def test_some_plants_are_registered():
