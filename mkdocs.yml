@@ -54,6 +54,7 @@ nav:
       - "Quadcopter to helicopter: transfer with a sparse GP": tutorials/quadcopter_helicopter.py
       - Exporting the policy and calling the generated C: tutorials/export_c.py
       - MPC with a transferred GP model: tutorials/mpc_gp.py
+      - "Your own system: Gymnasium and CasADi ODE plants": tutorials/your_own_plant.py
   - Guides:
       - Trapper Keeper transfer: transfer.md
       - Export: export.md

@@ -25,6 +25,8 @@ WRITES = {
     "quadcopter_helicopter.py": ["aircraft_autopilot.png", "aircraft_dynamics_difference.png",
                                  "quadcopter_helicopter.png", "quadcopter_helicopter.json",
                                  "quadcopter_source/manifest.json"],
+    "your_own_plant.py": ["your_own_plant.png", "your_own_plant.json",
+                          "pendulum_source/manifest.json"],
 }
 
 
@@ -86,9 +88,40 @@ def check_quadcopter_helicopter(out: Path) -> None:
     assert rec["target_model_points"] == src.m > rec["max_full_points"]
 
 
+def check_your_own_plant(out: Path) -> None:
+    """Quick size: the Gymnasium source, the transfer schedule, the ODE's linearisation
+    against its closed form, and the Gymnasium and ODE plants on the same start."""
+    import scipy.linalg
+
+    from tk_casadi.transfer import load_source
+
+    rec = json.loads((out / "your_own_plant.json").read_text())
+    src = load_source(out / "pendulum_source")
+    steps = rec["steps"]
+    assert src.state_dim == 2 and src.input_dim == 4 and src.m == 3 * steps
+    assert len(rec["source_rewards"]) == 3
+    assert all(r < 0 for r in rec["source_env_returns"])   # Gymnasium's reward is a cost
+    assert rec["initial_warning"]   # Gymnasium's uniform start was flagged
+    runs = {r["algorithm"]: r for r in rec["runs"]}
+    assert set(runs) == {"pilco", "tk_simple_residual"}
+    for t, e in enumerate(runs["tk_simple_residual"]["episodes"][1:], start=1):
+        assert (e["n_real"], e["n_prototypes"]) == (t * steps, src.m - t * steps)
+        assert e["plant_log"]["end"] is None and len(e["plant_log"]["env_rewards"]) == steps
+    # RK4 (10 substeps) of theta'' = 15 sin(theta) + 3 tau, linearised at the top, against
+    # the matrix exponential of the linear system: RK4's error at h = 0.01 is ~1e-8
+    M = np.array([[0.0, 1.0, 0.0], [15.0, 0.0, 3.0], [0.0, 0.0, 0.0]])
+    E = scipy.linalg.expm(0.1 * M)
+    np.testing.assert_allclose(rec["jacobian_A"], E[:2, :2], atol=1e-6)
+    np.testing.assert_allclose(np.ravel(rec["jacobian_B"]), E[:2, 2], atol=1e-6)
+    # the same policy from the same start: Gymnasium's semi-implicit Euler vs RK4 differ by
+    # the integration error (degrees over a quick episode), not by a wrong model (radians)
+    assert rec["same_start"]["max_angle_gap"] < 0.1
+
+
 #: checks of what a tutorial wrote, beyond the files existing
 CHECKS = {"transfer_cartpole.py": check_transfer_cartpole,
-          "quadcopter_helicopter.py": check_quadcopter_helicopter}
+          "quadcopter_helicopter.py": check_quadcopter_helicopter,
+          "your_own_plant.py": check_your_own_plant}
 
 
 def test_every_tutorial_is_listed_here_and_in_the_docs_nav():
