@@ -195,3 +195,37 @@ def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(t
     assert result["config"]["seed"] == 0 and len(result["config_hash"]) == 64
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "seed 0: done earlier" in again.stdout
+
+
+def test_gymnasium_pendulum_study_uses_the_learn_commands_options(tmp_path):
+    """The study measures `tk-casadi learn --plant gymnasium:Pendulum-v1`: its options are
+    the command's (the result file's), apart from the wall-clock limit it lifts."""
+    pytest.importorskip("gymnasium")
+    from studies.cartpole_swingup import wilson_interval as reference
+    from studies.gymnasium_pendulum import cli_learn_options, wilson_interval
+    from tk_casadi.cli import main
+
+    out = tmp_path / "run.json"
+    assert main(["learn", "--plant", "gymnasium:Pendulum-v1", "--episodes", "0",
+                 "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["options"] == json.loads(json.dumps(
+        cli_learn_options(episodes=0).identity()))
+    for k, n in ((0, 10), (7, 10), (10, 10), (3, 25)):
+        assert wilson_interval(k, n) == reference(k, n)
+
+
+def test_gymnasium_pendulum_study_quick_runs_and_resumes(tmp_path):
+    pytest.importorskip("gymnasium")
+    out = tmp_path / "pend"
+    cmd = [sys.executable, str(ROOT / "studies" / "gymnasium_pendulum.py"), "--quick",
+           "--out", str(out)]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    first = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert first.returncode == 0, first.stderr[-3000:]
+    rec = json.loads((Path(str(out) + "_quick") / "seed_0.json").read_text())
+    assert len(rec["rewards"]) == 3 and len(rec["env_returns"]) == 3
+    assert len(rec["last_states"]) == 11 and 0 <= rec["caught"] <= 2
+    assert "learned in the last episode: " in first.stdout and "Wilson interval" in first.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "done earlier" in again.stdout
