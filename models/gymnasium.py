@@ -427,7 +427,11 @@ class GymnasiumPlant(Plant):
         """
         if self._ended is not None and self._failure is None:
             raise EpisodeEndError(f"{self.name}: {self._ended}; no further steps")
-        return super().step(u)
+        try:
+            return super().step(u)
+        except NonFiniteStateError as exc:   # a non-finite observation: refuse to go on
+            self._failure = str(exc)
+            raise
 
     def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         a = u.astype(self._act_space.dtype)

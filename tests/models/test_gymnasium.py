@@ -26,6 +26,7 @@ from tk_casadi.errors import (  # noqa: E402
     InitialStateWarning,
     NonFiniteStateError,
     OptionError,
+    PhysicsError,
     PlantInputError,
     SpaceError,
     UnknownPlantError,
@@ -271,6 +272,8 @@ def test_non_finite_observation_ends_the_episode_naming_the_space():
     with pytest.warns(EpisodeWarning, match="non-finite observation.*Box"):
         X, _, R = run_episode(plant, np.random.default_rng(0), 6, lambda x: np.zeros(2))
     assert len(X) == 2 and np.all(R[1:] == 0)
+    with pytest.raises(PhysicsError, match="refusing to step after a failure"):
+        plant.step(np.zeros(2))
     with pytest.raises(NonFiniteStateError, match="observation space Box"):
         toy(nan_at=0)
 
