@@ -74,3 +74,4 @@ nav:
       - Export and pictures: api/export.md
       - Transfer and studies: api/transfer.md
       - Plants, validation, results, errors: api/core.md
+      - "Your own plants: Gymnasium and ODE": api/plants.md
