@@ -113,9 +113,12 @@ def check_your_own_plant(out: Path) -> None:
     E = scipy.linalg.expm(0.1 * M)
     np.testing.assert_allclose(rec["jacobian_A"], E[:2, :2], atol=1e-6)
     np.testing.assert_allclose(np.ravel(rec["jacobian_B"]), E[:2, 2], atol=1e-6)
-    # the same policy from the same start: Gymnasium's semi-implicit Euler vs RK4 differ by
-    # the integration error (degrees over a quick episode), not by a wrong model (radians)
-    assert rec["same_start"]["max_angle_gap"] < 0.1
+    # the same policy from the same start: the Euler map is Gymnasium's step (float32
+    # observations: ~1e-6); the ODE parts from it by Euler's first-order error, a few
+    # mrad per step early on (a wrong model would be off by tenths of a radian)
+    same = rec["same_start"]
+    assert same["euler_gap"] < 1e-5 and abs(same["euler_reward"] - same["gym_reward"]) < 1e-5
+    assert 1e-4 < same["gap_04"] < 0.05
 
 
 #: checks of what a tutorial wrote, beyond the files existing

@@ -70,7 +70,7 @@ SOURCE_EPISODES = 2 if QUICK else 5  # controlled source episodes after a random
 TARGET_EPISODES = 2 if QUICK else 4  # controlled target episodes after the first
 MAX_ITER = 3 if QUICK else 100       # IPOPT iterations per policy search
 BASIS = 5 if QUICK else 50           # RBF basis functions of the policy
-SOURCE_MASS, TARGET_MASS = 1.0, 1.6  # kg
+SOURCE_MASS, TARGET_MASS = 1.0, 1.3  # kg
 t_start = time.perf_counter()
 
 # %% [markdown]
@@ -182,11 +182,13 @@ print(f"source artefact: {source.m} transitions, model inputs "
 #
 # ## 3. Trapper Keeper to a heavier pendulum
 #
-# The target pendulum is 60 % heavier: with the same 2 N m the motor turns it less, so
-# the source policy's swing is too weak. Trapper Keeper starts the target with the
-# source policy and fills the GP training set with prototypes (source transitions
-# corrected towards the target's dynamics); PILCO starts from one random episode. Both
-# get the source's learner settings.
+# The target pendulum is 30 % heavier: with the same 2 N m the motor turns it less, so
+# the source policy's swing is too weak. (At 60 % heavier neither algorithm learned the
+# swing-up within four 4-second target episodes in a trial run: a simple energy-pumping
+# controller needs the whole 4 s to get that rod up, against 3 s for this one.) Trapper
+# Keeper starts the target with the source policy and fills the GP training set with
+# prototypes (source transitions corrected towards the target's dynamics); PILCO starts
+# from one random episode. Both get the source's learner settings.
 
 # %%
 target_plant = gym_pendulum(TARGET_MASS)
@@ -254,29 +256,60 @@ ode_plant = ODEPlant(pendulum_function(SOURCE_MASS), 0.1, action_low=[-2.0],
                      episode_steps=STEPS, name="pendulum ODE")
 
 # %% [markdown]
-# Is it the same system? Run the source's final policy on both from the same start.
-# Gymnasium integrates with semi-implicit Euler steps of 0.05 s (and caps the speed at
-# 8 rad/s); RK4 at 0.01 s is closer to the exact motion, so the two trajectories drift
-# apart slowly, by the integration error of Gymnasium's coarse step.
+# Is it the same system? Gymnasium does not integrate this ODE finely: it takes one
+# semi-implicit Euler step of 0.05 s (`θ̇ += 0.05 θ̈`, then `θ += 0.05 θ̇`) and caps the
+# speed at 8 rad/s. That map is a second `casadi.Function`, a *discrete* one, and
+# `ODEPlant(..., discrete=True)` makes it a plant too. Run the source's final policy on
+# all three from the same start:
 
 # %%
+def gymnasium_step(m: float, g: float = 10.0, l: float = 1.0) -> ca.Function:
+    """Gymnasium's update over one control period (two steps of 0.05 s)."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    theta, theta_dot = x[0], x[1]
+    tau = ca.fmin(ca.fmax(u[0], -2.0), 2.0)
+    for _ in range(2):
+        theta_dot = theta_dot + 0.05 * (3 * g / (2 * l) * ca.sin(theta) + 3 / (m * l**2) * tau)
+        theta_dot = ca.fmin(ca.fmax(theta_dot, -8.0), 8.0)
+        theta = theta + 0.05 * theta_dot
+    return ca.Function("gymnasium_step", [x, u], [ca.vertcat(theta, theta_dot)])
+
+
+euler_plant = ODEPlant(gymnasium_step(SOURCE_MASS), 0.1, discrete=True, action_low=[-2.0],
+                       action_high=[2.0], initial_mean=[np.pi, 0.0],
+                       initial_cov=0.1**2 * np.eye(2), target=[0.0, 0.0],
+                       reward_weights=[1.0, 0.0], reward_width=0.5, angle_indices=(0,),
+                       episode_steps=STEPS, name="pendulum Euler map")
 act = log.policy.action
 spec = log.spec
 
 
-def policy_on(plant):
-    return lambda x: act(log.theta, augmented_inputs(spec, x)[0])
+def policy(x):
+    return act(log.theta, augmented_inputs(spec, x)[0])
 
 
-runs_same_start = {}
-for plant in (source_plant, ode_plant):
-    X, U, R = run_episode(plant, np.random.default_rng(SEED + 100), STEPS, policy_on(plant))
-    runs_same_start[plant.name] = (X, R)
-(X_gym, R_gym), (X_ode, R_ode) = runs_same_start.values()
+same_start = {}
+for plant in (source_plant, euler_plant, ode_plant):
+    X, U, R = run_episode(plant, np.random.default_rng(SEED + 100), STEPS, policy)
+    same_start[plant.name] = (X, R)
+    print(f"{plant.name:20s}: reward {R.sum():5.2f}, angle after 0.4 s "
+          f"{X[min(4, STEPS), 0]:.4f} rad, |θ̇| up to {np.abs(X[:, 1]).max():.1f} rad/s")
+(X_gym, R_gym), (X_euler, R_euler), (X_ode, R_ode) = same_start.values()
+gap_euler = float(np.abs(X_gym - X_euler).max())
 gap = np.abs(X_gym[:, 0] - X_ode[:, 0])
-print(f"final policy, same start: reward {R_gym.sum():.1f} on Gymnasium, {R_ode.sum():.1f} "
-      f"on the ODE; largest angle difference {np.degrees(gap.max()):.1f} degrees "
-      f"(after 1 s: {np.degrees(gap[min(10, STEPS)]):.2f})")
+print(f"largest difference from Gymnasium: the Euler map {gap_euler:.1e}, the ODE "
+      f"{gap.max():.3f} rad (after 0.4 s: {gap[min(4, STEPS)]:.3f} rad)")
+
+# %% [markdown]
+# The discrete map *is* Gymnasium's pendulum: the same episode to float32 rounding (the
+# environment's observation is float32). The ODE is the physics the map approximates,
+# and the two part within the first swing: semi-implicit Euler is a first-order method,
+# off by about `0.05² θ̈ / 2` per step (a few mrad at the torques of a swing-up), and a
+# swing-up is sensitive to where the rod is when it reaches the top. In the full-size run
+# the policy learned on Gymnasium swings the pendulum up there, and on the ODE it
+# overshoots and spins it round: a policy is learned for the step it was trained on.
+# The gap between a simulator and the physics it approximates is itself a transfer
+# problem, of the kind Trapper Keeper addresses.
 
 # %% [markdown]
 # The ODE plant keeps the symbolic form: `step_function` is an SX `casadi.Function`
@@ -297,10 +330,8 @@ gen.add(step)
 print(f"C code of the step: {len(gen.dump().splitlines())} lines")
 
 # %% [markdown]
-# The registered `pendulum_ode` plant is this pendulum (with `m`, `l`, `g` as parameters),
-# and `models.plants.pendulum.pendulum_gym_step` is Gymnasium's own discrete step as a
-# CasADi expression; an `ODEPlant(..., discrete=True)` of it steps exactly as the
-# environment does.
+# The registered `pendulum_ode` plant is this pendulum's ODE (with `m`, `l`, `g` as
+# parameters), and `models.plants.pendulum.pendulum_gym_step` is the Euler map above.
 
 # %%
 seconds = time.perf_counter() - t_start
@@ -310,8 +341,9 @@ write_json_atomic(OUT / "your_own_plant.json", {
     "source_env_returns": [r.plant_log["env_return"] for r in log.records],
     "source_learned": [pendulum_upright(r.states, 0.1) for r in log.records],
     "runs": [r.to_dict() for r in runs],
-    "same_start": {"gym_reward": float(R_gym.sum()), "ode_reward": float(R_ode.sum()),
-                   "max_angle_gap": float(gap.max())},
+    "same_start": {"gym_reward": float(R_gym.sum()), "euler_reward": float(R_euler.sum()),
+                   "ode_reward": float(R_ode.sum()), "euler_gap": gap_euler,
+                   "max_angle_gap": float(gap.max()), "gap_04": float(gap[min(4, STEPS)])},
     "initial_warning": bool(caught), "jacobian_A": A.tolist(), "jacobian_B": B.tolist()})
 print(f"this tutorial took {seconds:.0f} s")
 
