@@ -12,6 +12,7 @@ import dataclasses
 import casadi as ca
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 import models
 from models.base import PlantInputError, SymbolicPlant, augment_angles, rk4_step
@@ -46,7 +47,8 @@ def _rollout(plant: models.Plant, seed: int, n: int) -> np.ndarray:
 #: the parameter each plant's transfer tasks vary (paper section 5)
 TRANSFER_PARAMETER = {"cartpole": "pole_mass", "cartpole_symbolic": "pole_mass",
                       "mountain_car": "engine_power", "quadcopter": "mass",
-                      "helicopter": "mass"}
+                      "helicopter": "mass", "gymnasium:Pendulum-v1": "m",
+                      "pendulum_ode": "m"}
 
 
 def test_some_plants_are_registered():
@@ -125,15 +127,22 @@ class TestEveryPlant:
         h = crit.hold_states(plant.dt)
         assert h == round(1.0 / plant.dt) and h <= plant.episode_steps
 
-        def at(d):  # a state at distance d from the target (x is the first entry)
-            x = np.array(plant.target, dtype=float)
-            x[0] += d
-            return x
+        def at(d):  # a state at distance d from the target, moving the first entry
+            # (linear in d for a position; a chord for an angle, solved for)
+            def moved(s):
+                x = np.array(plant.target, dtype=float)
+                x[0] += s
+                return x
+
+            s = brentq(lambda s: plant.distance(moved(s)) - d, 0.0, 3.0 * d, xtol=1e-15)
+            return moved(s)
 
         tol = crit.tolerance
         assert plant.distance(at(0.5 * tol)) == pytest.approx(0.5 * tol, rel=1e-12)
         steps = plant.episode_steps
-        states = np.array([at(5.0)] * (steps + 1 - h) + [at(0.99 * tol)] * h)
+        far = np.asarray(plant.initial_mean, dtype=float)   # where every task starts
+        assert plant.distance(far) > 2 * tol
+        states = np.array([far] * (steps + 1 - h) + [at(0.99 * tol)] * h)
         assert crit.met(plant, states) and episode_success(plant, states, steps)
         late = states.copy()
         late[-1] = at(1.01 * tol)
