@@ -188,7 +188,9 @@ def check_row(monkeypatch, plant, source, name: str, seed: int = SEED) -> None:
 
 
 def test_rows_are_all_specified():
-    assert set(ROWS) == set(ALGORITHMS)
+    # every single-source row; the multi-source rows (several sources) are checked in
+    # test_multi.py against their own recomputation
+    assert set(ROWS) == {n for n, a in ALGORITHMS.items() if not a.multi_source}
     for name, (_, filt, reading, source_policy) in ROWS.items():
         a = ALGORITHMS[name]
         assert (a.filter, a.reading, a.source_policy) == (filt, reading, source_policy)
@@ -224,7 +226,7 @@ def _pilco_with_source_start(monkeypatch):
 
     def hook(self, source, rng, gp_options=None, scale=None):
         if self.kind == "pilco":
-            return algorithms.QTLSet(source.log_hyp)
+            return algorithms.QTLSet(algorithms.as_sources(source)[0].log_hyp)
         return real(self, source, rng, gp_options, scale)
 
     monkeypatch.setattr(algorithms.Algorithm, "training_set", hook)
