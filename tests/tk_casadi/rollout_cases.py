@@ -81,11 +81,18 @@ def cartpole_model(angles: tuple[int, ...] = ANGLES) -> GPModel:
 @cache
 def near_deterministic_model() -> GPModel:
     """The fitted model's length-scales and signal stds on the exact deltas, with a noise
-    std of 1e-3: its latent variance near the data is small (kappa(K) ~ 1.5e3)."""
+    std of 1e-2: its latent variance near the data is small.
+
+    Not smaller: the latent variance ``alpha^2 - k^T iK k`` is a difference of numbers
+    that are ~1e7 times larger than itself at a noise std of 1e-3 (signal variance 21,
+    latent variance 5.6e-6 for the angular velocity), and its rounding then moved the
+    predicted covariance at step 5 by 1.8 % between a native and an x86-64-v2 build of the
+    compiled routines, several Monte-Carlo standard errors. At 1e-2 the builds (native,
+    x86-64-v2, pure MX) agree to 4e-5 relative, 0.01 standard errors."""
     X, U, dX, _ = transitions()
     Z = np.hstack([augmented_inputs(cartpole_spec(1), X), U])
     log_hyp = np.array(cartpole_model().log_hyp)
-    log_hyp[-1] = np.log(1e-3)
+    log_hyp[-1] = np.log(1e-2)
     return GPModel.from_data(Z, dX, log_hyp)
 
 

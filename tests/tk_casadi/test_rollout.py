@@ -261,10 +261,11 @@ def test_horizon_covariances_match_monte_carlo():
     of the return function (its diagonal, exactly).
 
     Why std 0.005 (measured with N = 1e5): moment matching's error in the covariances
-    grows with the input spread (the worst entry at std 0.02 is 11-12 standard errors at
-    step 5, at 0.01 3.5-6.5, over 5 sample seeds each), while at 0.005 the worst of the
-    50 entries over 5 steps is 1.7-3.5 standard errors over 25 sample seeds, the spread
-    of pure Monte-Carlo noise.
+    grows with the input spread (with a noise std of 1e-3, the worst entry at std 0.02 was
+    11-12 standard errors at step 5, at 0.01 3.5-6.5, over 5 sample seeds each), while at
+    0.005 the worst of the 50 entries over 5 steps is 1.4-3.1 standard errors over 12
+    sample seeds (noise std 1e-2, :func:`near_deterministic_model`), the spread of pure
+    Monte-Carlo noise.
     The covariance grows 100-fold over the horizon, through the propagated and the
     latent-variance terms alike."""
     from tests.tk_casadi.rollout_cases import squash_np, unsquashed_action_np
