@@ -64,3 +64,21 @@ def test_bench_sparse_quick(tmp_path):
     assert "| FITC 15 | 150 | 15 |" in out and "| full 150 | 150 |" in out
     assert "vs NumPy" in out and "FAILED" not in out
     assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
+
+
+def test_bench_run_quick(tmp_path):
+    """Whole runs at CI size: every part timed, counts and rewards printed, the helicopter
+    run's stand-in source built, nothing left in the working directory."""
+    proc = _run(["-m", "benchmarks.bench_run", "--quick", "--helicopter"], tmp_path, 300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "pinned to core" in out or "not pinned" in out
+    for label in ("cart-pole x2 pilco", "cart-pole x2 tk_simple_residual", "cart-pole x2 tk_all",
+                  "quadcopter -> helicopter tk_simple"):
+        assert f"### {label} seed 0" in out, label
+        assert f"| {label} | 0 |" in out, label
+    assert out.count("| ep | rows (real+proto) | reward |") == 4
+    assert out.count("\nrewards: ") == 4 and out.count("IPOPT: ") == 4
+    assert "search CPU / own evaluations" in out and "r+g cost s" in out
+    assert "helicopter source: stand-in, m = 20 rows" in out and "FAILED" not in out
+    assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
