@@ -67,17 +67,17 @@ import numpy as np  # noqa: E402
 import models  # noqa: E402
 import tk_casadi.learner as learner_module  # noqa: E402
 import tk_casadi.transfer.prototypes as prototypes_module  # noqa: E402
+import tk_casadi.transfer.runner as runner_module  # noqa: E402
 from tk_casadi.learner import EpisodeRecord, Learner, LearnerOptions, LearningLog  # noqa: E402
 from tk_casadi.search import PolicySearch  # noqa: E402
 from tk_casadi.study.catalog import get_study  # noqa: E402
-from tk_casadi.transfer.algorithms import get_algorithm  # noqa: E402
 from tk_casadi.transfer.artifact import (  # noqa: E402
     SourceArtifact,
     load_source,
     shipped_source,
     source_from_log,
 )
-from tk_casadi.transfer.runner import source_options, target_options  # noqa: E402
+from tk_casadi.transfer.runner import run_transfer, source_options, target_options  # noqa: E402
 
 PARTS = ("search", "build", "fit", "proto", "rest")
 
@@ -101,6 +101,7 @@ class Clock:
     """Wall and CPU seconds per part, per episode (the current episode's bucket)."""
 
     def __init__(self) -> None:
+        self.start = _now()  # of the current episode
         self.episodes: list[dict] = []
         self.current: dict = self._bucket()
         self.measure = np.zeros(2)  # time spent measuring costs: not the run's
@@ -119,10 +120,10 @@ class Clock:
             w1, c1 = _now()
             self.current[name] += (w1 - w, c1 - c)
 
-    def close_episode(self, start: tuple[float, float]) -> tuple[float, float]:
+    def close_episode(self) -> None:
         """End the current episode's bucket; ``rest`` is its time not in another part."""
         w1, c1 = _now()
-        total = np.array([w1 - start[0], c1 - start[1]]) - self.measure
+        total = np.array([w1 - self.start[0], c1 - self.start[1]]) - self.measure
         self.measured += self.measure
         self.measure = np.zeros(2)
         known = sum(self.current[p] for p in PARTS if p != "rest")
@@ -133,7 +134,7 @@ class Clock:
         self.current["total"] = total
         self.episodes.append(self.current)
         self.current = self._bucket()
-        return w1, c1
+        self.start = (w1, c1)
 
 
 CLOCK: list[Clock] = []  # the clock of the run in progress (one slot)
@@ -203,6 +204,25 @@ class TimedSearch(PolicySearch):
 
 
 class TimedLearner(Learner):
+    """Learner whose ``training_set`` hook and GP fits are timed on the run's
+    :class:`Clock`, and whose episodes close the clock's buckets."""
+
+    def __init__(self, plant, options=None, training_set=None, on_episode=None) -> None:
+        clock = CLOCK[0]
+        timed = None
+        if training_set is not None:
+            def timed(inputs, targets, episode):
+                with clock.part("proto"):
+                    return training_set(inputs, targets, episode)
+
+        def closing(rec: EpisodeRecord) -> None:
+            clock.close_episode()
+            if on_episode is not None:
+                on_episode(rec)
+
+        super().__init__(plant, options, training_set=timed, on_episode=closing)
+        clock.start = _now()
+
     def _fit(self, data, init, previous):
         with CLOCK[0].part("fit"):
             model = super()._fit(data, init, previous)
@@ -212,19 +232,22 @@ class TimedLearner(Learner):
 
 @contextmanager
 def instrumented():
-    """The learner builds :class:`TimedSearch`; fits inside prototype generation are
-    timed (restored afterwards)."""
+    """:func:`~tk_casadi.transfer.runner.run_transfer` builds a :class:`TimedLearner`,
+    whose loop builds :class:`TimedSearch`; the GP fits inside prototype generation are
+    timed too (all restored afterwards)."""
     real_fit = prototypes_module.fit_gp
 
     def timed_fit(*args, **kwargs):
         with CLOCK[0].part("proto_fits"):
             return real_fit(*args, **kwargs)
 
+    runner_module.Learner = TimedLearner
     learner_module.PolicySearch = TimedSearch
     prototypes_module.fit_gp = timed_fit
     try:
         yield
     finally:
+        runner_module.Learner = Learner
         learner_module.PolicySearch = PolicySearch
         prototypes_module.fit_gp = real_fit
 
@@ -238,30 +261,15 @@ def apply_settings(opts: LearnerOptions, settings: str) -> LearnerOptions:
 
 def run_one(plant, source: SourceArtifact, algorithm: str, episodes: int, seed: int,
             opts: LearnerOptions, repeat: int) -> dict:
-    """One transfer run as :func:`tk_casadi.transfer.runner.run_transfer` makes it (same
-    hook, generators and options), timed part by part."""
-    algo = get_algorithm(algorithm)
-    hook = algo.training_set(source, np.random.default_rng([seed, 1]), gp_options=opts.gp)
+    """One run of :func:`tk_casadi.transfer.runner.run_transfer` (what a study runs),
+    timed part by part."""
     clock = Clock()
     CLOCK[:] = [clock]
     TimedSearch.repeat = repeat
-    start = [_now()]
-
-    def on_episode(rec: EpisodeRecord) -> None:
-        start[0] = clock.close_episode(start[0])
-
-    timed_hook = None
-    if hook is not None:
-        def timed_hook(inputs, targets, episode):
-            with clock.part("proto"):
-                return hook(inputs, targets, episode)
-
-    learner = TimedLearner(plant, opts, training_set=timed_hook, on_episode=on_episode)
-    theta0 = source.theta if algo.source_policy else None
     w0, c0 = _now()
     with instrumented(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        log: LearningLog = learner.run(np.random.default_rng(seed), theta0=theta0)
+        log = run_transfer(plant, source, algorithm, episodes, seed, options=opts).log
     w1, c1 = _now()
     eps = []
     for rec, t in zip(log.records, clock.episodes, strict=True):
