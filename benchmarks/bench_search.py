@@ -36,13 +36,15 @@ from tk_casadi.learner import Learner, LearnerOptions, transitions  # noqa: E402
 from tk_casadi.rollout import DynamicsData  # noqa: E402
 from tk_casadi.search import PolicySearch, SearchOptions  # noqa: E402
 
-#: name -> SearchOptions keywords (max_iter is set by --max-iter unless given here)
+#: name -> SearchOptions keywords (max_iter is set by --max-iter unless given here); no
+#: stall stop in any, so that each runs its iterations as when the variants were compared
 VARIANTS = {
-    "old": dict(watchdog=True, lbfgs_initialization="scalar1", max_iter=100),
-    "no-watchdog": dict(lbfgs_initialization="scalar1", max_iter=100),
-    "scalar2-100": dict(lbfgs_initialization="scalar2", max_iter=100),
-    "scalar2-150": dict(lbfgs_initialization="scalar2", max_iter=150),
-    "scalar2-300": dict(lbfgs_initialization="scalar2", max_iter=300),
+    "old": dict(watchdog=True, lbfgs_initialization="scalar1", max_iter=100,
+                stall_iterations=0),
+    "no-watchdog": dict(lbfgs_initialization="scalar1", max_iter=100, stall_iterations=0),
+    "scalar2-100": dict(lbfgs_initialization="scalar2", max_iter=100, stall_iterations=0),
+    "scalar2-150": dict(lbfgs_initialization="scalar2", max_iter=150, stall_iterations=0),
+    "scalar2-300": dict(lbfgs_initialization="scalar2", max_iter=300, stall_iterations=0),
 }
 
 

@@ -79,7 +79,7 @@ class SearchOptions:
         Stop a solve once its best predicted return has improved by less than
         ``stall_tolerance`` over the last ``stall_iterations`` IPOPT iterations
         (0: never; the solve runs to ``max_iter``). Such a solve reports status
-        ``"Stalled"``, which counts as success.
+        ``"Stalled"``, which counts as success. Default 25, as in the swing-up study.
     stall_tolerance : float
         Improvement of the predicted return (in reward units) that counts as progress.
     random_start_margin : float
@@ -97,7 +97,9 @@ class SearchOptions:
         limited-memory Hessian between updates. ``"scalar1"`` (IPOPT's default,
         ``sigma = s'y / s's``) or ``"scalar2"`` (``sigma = y'y / s'y``, the usual L-BFGS
         choice: larger, so shorter first trial steps and fewer line-search backtracks), or
-        ``"scalar3"``, ``"scalar4"``, ``"constant"``.
+        ``"scalar3"``, ``"scalar4"``, ``"constant"``. Default ``"scalar2"``: with
+        ``"scalar1"`` the cart-pole searches took 5-7 objective evaluations per iteration
+        (the line search backtracking), with ``"scalar2"`` 1.1-1.5 (issue 22).
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -127,11 +129,11 @@ class SearchOptions:
     use_kernel: bool = True
     random_starts: int = 0
     workers: int = 1
-    stall_iterations: int = 0
+    stall_iterations: int = 25
     stall_tolerance: float = 1e-2
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
-    lbfgs_initialization: str = "scalar1"
+    lbfgs_initialization: str = "scalar2"
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True

@@ -33,8 +33,13 @@ def plant():
 
 @pytest.fixture(scope="module")
 def small_run(plant):
-    log = Learner(plant, LearnerOptions(episodes=2, **SMALL)).run(np.random.default_rng(3))
-    return log
+    # IPOPT's "scalar1" L-BFGS scaling, not the default "scalar2": its longer first steps
+    # are what 15 iterations at this size need. With "scalar2" (shorter steps, 1-2
+    # evaluations per iteration instead of 3-4) this seed's reward rose to 0.005 after 15
+    # iterations and to 0.42-0.85 after 30, depending on the BLAS threads (issue 22)
+    opts = LearnerOptions(episodes=2, **dict(SMALL, search=replace(
+        SMALL["search"], lbfgs_initialization="scalar1")))
+    return Learner(plant, opts).run(np.random.default_rng(3))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])

@@ -94,7 +94,10 @@ def test_expected_return_method_matches_numpy(search, problem, first_result):
 
 def test_warm_start_from_the_result_does_not_get_worse(search, first_result):
     again = solve_quietly(search, first_result.theta)
-    np.testing.assert_allclose(again.initial_return, first_result.expected_return, rtol=1e-12)
+    # the search's value at its result may come from the value-and-gradient Function, the
+    # start's from the return alone: equal up to the compiled routine's rounding, about
+    # 1e-9 relative (SearchOptions.value_with_gradient; 2e-12 measured here with scalar2)
+    np.testing.assert_allclose(again.initial_return, first_result.expected_return, rtol=1e-9)
     assert again.expected_return >= first_result.expected_return
 
 
