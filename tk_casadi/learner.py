@@ -109,7 +109,11 @@ class LearnerOptions:
         Largest training set fitted with the full GP (PILCO: 300); larger ones get a FITC
         sparse GP (:func:`tk_casadi.gp.fit_sparse_gp`). None: always the full GP.
     n_inducing : int
-        Inducing inputs of the sparse GP (PILCO: 300), at most ``max_full_points``.
+        Inducing inputs of the sparse GP, at most ``max_full_points``. 100 (PILCO: 300):
+        a FITC model with 300 inducing inputs on 320 rows costs as much to search as the
+        full GP and 30 times as much to fit; with 100 the cart-pole's predicted returns
+        stay within 0.1 % of the full GP's and a return + gradient costs a third
+        (``docs/pilco_engine.md``, issue 22).
     sparse_gp : SparseGPFitOptions
         Settings of the sparse fit; its ``gp`` field is replaced by ``gp`` above, so that
         penalties, bounds and the initial full-GP fit follow one setting.
@@ -131,7 +135,7 @@ class LearnerOptions:
     search: SearchOptions = field(default_factory=SearchOptions)
     warm_start_hyperparameters: bool = True
     max_full_points: int | None = 300
-    n_inducing: int = 300
+    n_inducing: int = 100
     sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
     planning_std_scale: float = 1.0
 

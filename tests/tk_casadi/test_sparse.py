@@ -440,9 +440,10 @@ def test_bad_learner_sparse_options(kw, match):
         LearnerOptions(**kw)
 
 
-def test_learner_defaults_follow_pilco():
+def test_learner_defaults():
+    """PILCO's threshold of 300 rows; 100 inducing inputs, not PILCO's 300 (issue 22)."""
     o = LearnerOptions()
-    assert o.max_full_points == 300 and o.n_inducing == 300
+    assert o.max_full_points == 300 and o.n_inducing == 100
     assert LearnerOptions(max_full_points=None).max_full_points is None
 
 
