@@ -152,6 +152,22 @@ class TransferRun:
                    theta=list(d.get("theta", [])), prototypes=list(d.get("prototypes", [])))
 
 
+def _hook_gp_options(opts: LearnerOptions) -> GPFitOptions:
+    """The settings of the GP fits inside a transfer algorithm's hook (Trapper Keeper's
+    ``f_source``, ``f_target`` and ``f_tau``): the learner's, with the hyper-parameters
+    fitted on a random subset of at most ``max_full_points`` rows (the posterior still
+    uses every row), the size above which the learner's own dynamics GP is sparse.
+
+    On the helicopter's sets a full fit on 1200 rows took 48.8 s of CPU and one on a
+    300-row subset 4.5 s, with a held-out error of 0.0166 against 0.0155 of the output
+    std (0.0309 against 0.0307 on 600 rows); a run has two such fits per episode (issue
+    22). A ``max_points`` set in ``opts.gp`` is kept.
+    """
+    if opts.gp.max_points is not None or opts.max_full_points is None:
+        return opts.gp
+    return dataclasses.replace(opts.gp, max_points=opts.max_full_points)
+
+
 def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, seed: int,
                  options: LearnerOptions | None = None,
                  on_episode: Callable[[EpisodeRecord], None] | None = None,
@@ -178,7 +194,8 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     check_compatible(plant, source, horizon=opts.horizon)
     learner_rng = np.random.default_rng(seed)
     hook_rng = np.random.default_rng([seed, 1])
-    hook = algo.training_set(source, hook_rng, gp_options=opts.gp, scale=scale)
+    hook = algo.training_set(source, hook_rng, gp_options=_hook_gp_options(opts),
+                             scale=scale)
     learner = Learner(plant, opts, training_set=hook, on_episode=on_episode)
     theta0 = None
     if algo.source_policy:

@@ -127,3 +127,32 @@ def test_the_target_must_fit_the_source(tiny_source):
     opts = target_options(tiny_source, 4, max_iter=7)
     assert opts.episodes == 4 and opts.search.max_iter == 7 and opts.n_basis == 4
     assert dataclasses.replace(opts, episodes=1).gp == tiny_source.options().gp
+
+
+def test_hook_fits_take_hyperparameters_from_at_most_max_full_points_rows(
+        target, tiny_source, monkeypatch):
+    """The GPs fitted inside a hook (f_source, f_target, f_tau) fit their hyper-parameters
+    on a subset of at most the learner's max_full_points rows: at the helicopter's 1200
+    rows a full fit took ten times the CPU of a 300-row one (issue 22). A max_points of the
+    learner's own GP options is kept."""
+    seen = []
+    original = PrototypeSet.__call__
+
+    def spy(self, inputs, targets, episode):
+        seen.append(self.gp_options)
+        return original(self, inputs, targets, episode)
+
+    monkeypatch.setattr(PrototypeSet, "__call__", spy)
+    opts = target_options(tiny_source, 1)
+    small = dataclasses.replace(opts, max_full_points=12, n_inducing=6)
+    run = run_transfer(target, tiny_source, "tk_all", episodes=1, seed=3, options=small)
+    assert seen and all(g.max_points == 12 for g in seen)
+    assert run.log.model.n_points == 8 + tiny_source.m  # the learner's own set is whole
+    seen.clear()
+    own = dataclasses.replace(small, gp=dataclasses.replace(small.gp, max_points=9))
+    run_transfer(target, tiny_source, "tk_all", episodes=1, seed=3, options=own)
+    assert seen and all(g.max_points == 9 for g in seen)
+    seen.clear()
+    run_transfer(target, tiny_source, "tk_all", episodes=1, seed=3,
+                 options=dataclasses.replace(opts, max_full_points=None))
+    assert seen and all(g.max_points is None for g in seen)
