@@ -460,6 +460,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--helicopter-only", action="store_true", help="only that run")
     ap.add_argument("--helicopter-source", default=None,
                     help="source artefact of the helicopter study (default: a stand-in)")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="controlled target episodes (default: the study's, 8 for the "
+                         "cart-pole and 24 for the helicopter): fewer, to measure the "
+                         "per-episode costs of a long run")
     ap.add_argument("--cpu", type=int, default=None,
                     help="core to pin to (default: the last one this process may use)")
     ap.add_argument("--repeat", type=int, default=3,
@@ -467,6 +471,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the results to this file")
     ap.add_argument("--quick", action="store_true", help="CI size: tiny budgets, no claim")
     args = ap.parse_args(argv)
+    if args.episodes is not None and args.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {args.episodes}")
     if hasattr(os, "sched_setaffinity"):
         allowed = sorted(os.sched_getaffinity(0))
         cpu = allowed[-1] if args.cpu is None else args.cpu
@@ -498,7 +504,9 @@ def main(argv: list[str] | None = None) -> int:
                      episodes, args.seeds[0], opts))
     runs = []
     for label, plant, source, algo, episodes, seed, opts in jobs:
-        o = apply_settings(opts, args.settings)
+        if args.episodes is not None:
+            episodes = args.episodes
+        o = dataclasses.replace(apply_settings(opts, args.settings), episodes=episodes)
         print(f"\n{label}, seed {seed}: 1 + {episodes} episodes, m = {source.m}, "
               f"{o.policy} policy{f' ({o.n_basis} RBFs)' if o.policy == 'rbf' else ''}, "
               f"horizon {o.horizon or o.episode_steps or plant.episode_steps}, search "
