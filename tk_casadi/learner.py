@@ -111,9 +111,8 @@ class LearnerOptions:
     n_inducing : int
         Inducing inputs of the sparse GP, at most ``max_full_points``. 100 (PILCO: 300):
         a FITC model with 300 inducing inputs on 320 rows costs as much to search as the
-        full GP and 30 times as much to fit; with 100 the cart-pole's predicted returns
-        stay within 0.1 % of the full GP's and a return + gradient costs a third
-        (``docs/pilco_engine.md``, issue 22).
+        full GP and 30 times as much to fit; with 100 a return + gradient costs a third
+        to a quarter (measurements in ``docs/pilco_engine.md``, issue 22).
     sparse_gp : SparseGPFitOptions
         Settings of the sparse fit; its ``gp`` field is replaced by ``gp`` above, so that
         penalties, bounds and the initial full-GP fit follow one setting.
