@@ -191,12 +191,17 @@ class TimedSearch(PolicySearch):
             counts["value_grad"] = sweep.n_value_grad - n0[1]
             counts["cost_rg"] = _min_cpu(lambda: sweep._value_grad(th, p), self.repeat)
             counts["cost_r"] = _min_cpu(lambda: sweep._value(th, p), self.repeat)
-            # what was timed is the search's objective: its value at the result is the
-            # predicted return the search reported
+            # what was timed is the search's objective: the value-only Function is the
+            # plain return's graph (equal to rounding), and the search's reported return
+            # (from either branch) agrees with it to the branches' rounding (up to 8e-8
+            # relative measured in cart-pole runs; 1e-6 here)
             J = -float(sweep._value(th, p))
-            if abs(J - res.expected_return) > 1e-8 * max(1.0, abs(J)):
+            J_plain = self.expected_return(th, m0, s0)
+            scale = max(1.0, abs(J))
+            if abs(J - J_plain) > 1e-12 * scale or abs(J - res.expected_return) > 1e-6 * scale:
                 PROBLEMS.append(f"the timed objective gives {J!r} at the search's result, "
-                                f"the search reported {res.expected_return!r}")
+                                f"the plain return {J_plain!r}, the search reported "
+                                f"{res.expected_return!r}")
         clock.current["counts"] = counts
         w1, c1 = _now()
         clock.measure += (w1 - w, c1 - c)

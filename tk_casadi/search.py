@@ -113,8 +113,9 @@ class SearchOptions:
         instead of letting CasADi run the forward pass a second time inside the
         gradient. It saves one forward pass per accepted point and wastes a reverse pass
         at the first rejected trial point of a line search. The values equal the plain
-        return's up to rounding (about 1e-9 relative, from the compiled routine's
-        derivative branch); on the swing-up study IPOPT took the same path either way
+        return's up to rounding (from the compiled routine's derivative branch: about
+        1e-9 relative on the swing-up, up to 8e-8 in the cart-pole transfer runs, where
+        the variance sums cancel more); on the swing-up study IPOPT took the same path either way
         (bit-identical policies and rewards on seeds 0-9). Ignored with
         ``hessian="exact"``, which needs CasADi's own derivatives.
     """
