@@ -191,6 +191,7 @@ LATER_OPTIONS = {
     "gp.hessian": "limited-memory",
     "sparse_gp.gp.hessian": "limited-memory",
     "search.value_with_gradient": True,
+    "search.precompute_policy": False,
 }
 
 

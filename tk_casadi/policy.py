@@ -106,20 +106,28 @@ class Policy(abc.ABC):
         if size != self.n_params:
             raise DataError(f"expected {self.n_params} parameters, got {size}")
 
-    def moments(self, theta, m, s):
+    def precompute(self, theta):
+        """What :meth:`moments` needs of ``theta`` alone, whatever the input distribution
+        (None: nothing). A rollout computes it once and hands it to every step's
+        :meth:`moments` (``pre``), instead of repeating it in each of the H steps."""
+        return None
+
+    def moments(self, theta, m, s, pre=None):
         """Moments of the squashed action at ``x ~ N(m, s)``.
 
         Parameters
         ----------
         theta : (n_params,) flat parameters (numbers or symbols)
         m : (d, 1), s : (d, d)
+        pre : optional, :meth:`precompute` of the same ``theta``
 
         Returns
         -------
         M : (F, 1), S : (F, F), C : (d, F) = ``inv(s) cov[x, u]``
         """
         self._check_theta(theta)
-        Ma, Sa, Ca = self._unsquashed_moments(theta, m, s)
+        Ma, Sa, Ca = (self._unsquashed_moments(theta, m, s) if pre is None
+                      else self._unsquashed_moments(theta, m, s, pre))
         M, S, C2 = squash_moments_graph(Ma, Sa, ca.DM(self.u_max))
         return M + ca.DM(self.u_offset), S, ca.mtimes(Ca, C2)
 
@@ -248,9 +256,17 @@ class RBFPolicy(Policy):
             cols.append(ca.solve(K, Yp[:, a]))
         return ca.horzcat(*cols)
 
-    def _unsquashed_moments(self, theta, m, s):
+    def precompute(self, theta):
+        """The weights ``beta = (K + 0.01^2 I)^-1 y`` (N, F): an N x N solve that does not
+        depend on the input distribution. Computed once per rollout instead of in every
+        step, a return + gradient of the swing-up's policy (N = 50, H = 40) costs
+        less (issue 22: the repeated solves were a quarter of it at n = 40)."""
         Xp, Yp, L = self._split(theta)
-        beta = self._beta(Xp, Yp, L)
+        return self._beta(Xp, Yp, L)
+
+    def _unsquashed_moments(self, theta, m, s, pre=None):
+        Xp, Yp, L = self._split(theta)
+        beta = self._beta(Xp, Yp, L) if pre is None else pre
         return gp_moments_graph(Xp, beta, None, self._log_hyp(L), m, s, model_uncertainty=False)
 
     def _unsquashed_action(self, theta, x):

@@ -132,7 +132,7 @@ class DynamicsData:
 
 
 def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, theta,
-                use_kernel: bool = True):
+                use_kernel: bool = True, pre=None):
     D, D1 = spec.state_dim, spec.aug_dim
     F = policy.action_dim
     mi = list(spec.model_inputs)
@@ -140,7 +140,7 @@ def _step_graph(data: DynamicsData, policy: Policy, spec: RolloutSpec, m, s, the
     ma, sa = _augment_graph(spec, m, s)
     # 2. policy on z[mi]
     mp, sp = ma[mi], sa[mi, mi]
-    Mu, Su, Cu = policy.moments(theta, mp, sp)
+    Mu, Su, Cu = policy.moments(theta, mp, sp, pre)
     czu = ca.mtimes(sa[:, mi], Cu)  # cov[z, u], D1 x F
     mj = ca.vertcat(ma, Mu)
     sj = ca.vertcat(ca.horzcat(sa, czu), ca.horzcat(czu.T, Su))
@@ -210,9 +210,25 @@ def build_step_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
                        ["m", "s", "theta"], ["m_next", "s_next", "r_next"])
 
 
+def _step_function_pre(data: DynamicsData, policy: Policy, spec: RolloutSpec,
+                       use_kernel: bool, pre_shape) -> ca.Function:
+    """:func:`build_step_function` with the policy's :meth:`~Policy.precompute` as a
+    fourth input ``(m, s, theta, pre)``."""
+    D = spec.state_dim
+    m = ca.MX.sym("m", D)
+    s = ca.MX.sym("s", D, D)
+    theta = ca.MX.sym("theta", policy.n_params)
+    pre = ca.MX.sym("pre", *pre_shape)
+    m1, s1, _, _ = _step_graph(data, policy, spec, m, s, theta, use_kernel, pre)
+    r1 = _expected_reward_graph(spec, m1, s1)
+    return ca.Function("rollout_step", [m, s, theta, pre], [m1, s1, r1],
+                       ["m", "s", "theta", "pre"], ["m_next", "s_next", "r_next"])
+
+
 def build_return_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
                           step: ca.Function | None = None,
-                          use_kernel: bool = True, inline: bool = True) -> ca.Function:
+                          use_kernel: bool = True, inline: bool = True,
+                          precompute_policy: bool = False) -> ca.Function:
     """Expected return ``(theta, m0, s0) -> J = sum_{t=1..H} E[r(x_t)]`` as an MX Function.
 
     Also returns the predicted means (D, H) and variances (D, H) of the trajectory.
@@ -222,18 +238,28 @@ def build_return_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
     reuses the one forward sweep; with ``inline=False`` the horizon holds ``H`` call nodes
     of the step Function, whose adjoints each re-run the step's forward sweep. Measured at
     n = 300, H = 40: return + gradient 0.24 s inlined against 0.40 s with call nodes.
+
+    With ``precompute_policy`` (and no ``step`` given) the policy's theta-only part
+    (:meth:`~tk_casadi.policy.Policy.precompute`: the RBF network's N x N solve for its
+    weights) is computed once and fed to every step, instead of once per step. The
+    return is bit-identical; the gradient differs by rounding (2e-13 relative measured),
+    which is enough to move IPOPT's path. Measured (cart-pole, 50 RBFs, H = 40, CPU):
+    return + gradient 0.0285 -> 0.0178 s at n = 40, about 10 ms less at every n.
     """
-    if step is None:
-        step = build_step_function(data, policy, spec, use_kernel)
     D = spec.state_dim
     theta = ca.MX.sym("theta", policy.n_params)
+    pre = policy.precompute(theta) if step is None and precompute_policy else None
+    if step is None:
+        step = (build_step_function(data, policy, spec, use_kernel) if pre is None
+                else _step_function_pre(data, policy, spec, use_kernel, pre.shape))
+    extra = [] if pre is None else [pre]  # the policy's theta-only part, once (not H times)
     m0 = ca.MX.sym("m0", D)
     s0 = ca.MX.sym("s0", D, D)
     m, s = m0, s0
     J = 0
     means, variances = [], []
     for _ in range(spec.horizon):
-        m, s, r = step.call([m, s, theta], inline, False)
+        m, s, r = step.call([m, s, theta, *extra], inline, False)
         J = J + r
         means.append(m)
         variances.append(ca.diag(s))

@@ -118,6 +118,14 @@ class SearchOptions:
         the variance sums cancel more); on the swing-up study IPOPT took the same path either way
         (bit-identical policies and rewards on seeds 0-9). Ignored with
         ``hessian="exact"``, which needs CasADi's own derivatives.
+    precompute_policy : bool
+        Compute the policy's theta-only part (the RBF network's N x N solve) once per
+        return instead of in each of the H steps
+        (:func:`~tk_casadi.rollout.build_return_function`): about 10 ms less per return +
+        gradient with 50 RBFs and H = 40 (0.0285 -> 0.0178 s at n = 40). The return is
+        bit-identical, the gradient equal to rounding, but that moves IPOPT's path (a
+        cart-pole run ended with other rewards), so it is off until a 10-seed check
+        shows that learning is not worse (issue 22).
     """
 
     max_iter: int = 60
@@ -138,6 +146,7 @@ class SearchOptions:
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
+    precompute_policy: bool = False
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -148,7 +157,8 @@ class SearchOptions:
         f.choice("hessian", ("limited-memory", "exact"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
-        f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient")
+        f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
+                  "precompute_policy")
         f.instance("ipopt_options", dict)
         f.require(all(isinstance(k, str) for k in self.ipopt_options),
                   f"must have string keys, got {self.ipopt_options!r}", field="ipopt_options")
@@ -357,8 +367,9 @@ class PolicySearch:
         self.policy = policy
         self.spec = spec
         D = spec.state_dim
-        self.return_function = build_return_function(data, policy, spec,
-                                                     use_kernel=self.options.use_kernel)
+        self.return_function = build_return_function(
+            data, policy, spec, use_kernel=self.options.use_kernel,
+            precompute_policy=self.options.precompute_policy)
         theta = ca.MX.sym("theta", policy.n_params)
         p = ca.MX.sym("p", D + D * D)  # initial mean and covariance
         # inlined, so that IPOPT's gradient evaluation reuses the forward sweep of f

@@ -288,6 +288,38 @@ def test_expected_rewards_and_return_match_monte_carlo():
     assert off_by_one.max() > 50, off_by_one
 
 
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_precomputed_policy_weights_give_the_same_return_and_gradient(use_kernel):
+    """precompute_policy computes the RBF weights once per return: the same return (the
+    same operations on the same numbers), the gradient equal to rounding (its adjoint
+    sums over the steps in another order; 2e-13 relative measured at n = 40-240), one
+    N x N solve in the graph instead of H (issue 22)."""
+    data, policy, theta, angles = setup("angle+rbf")
+    spec = cartpole_spec(6, angles)
+    m, s = initial_distribution("correlated")
+    th = ca.MX.sym("theta", policy.n_params)
+    outs, sizes = [], []
+    for pre in (False, True):
+        R = build_return_function(data, policy, spec, use_kernel=use_kernel,
+                                  precompute_policy=pre)
+        J, means, variances = R(th, m, s)
+        fn = ca.Function("f", [th], [J, means, variances, ca.gradient(J, th)])
+        outs.append([np.array(v) for v in fn(theta)])
+        sizes.append(R.n_instructions())
+    (J0, M0_, V0, g0), (J1, M1, V1, g1) = outs
+    assert J1 == J0 and np.array_equal(M1, M0_) and np.array_equal(V1, V0)
+    assert_close(g1, g0, rtol=1e-11)
+    assert np.max(np.abs(g0)) > 1e-2
+    assert sizes[1] < sizes[0]
+    # the linear policy has nothing to precompute: the same graph
+    lin, lin_theta = linear_policy(1, angles)
+    a = build_return_function(data, lin, spec, precompute_policy=True)(lin_theta, m, s)[0]
+    b = build_return_function(data, lin, spec)(lin_theta, m, s)[0]
+    assert float(a) == float(b) and lin.precompute(lin_theta) is None
+    np.testing.assert_array_equal(np.array(policy.precompute(ca.DM(theta))),
+                                  np.array(policy._beta(*policy._split(ca.DM(theta)))))
+
+
 # ------------------------------------------------------------ gradient vs FD
 @pytest.mark.parametrize("use_kernel", [True, False])
 def test_return_gradient_matches_finite_differences(use_kernel):

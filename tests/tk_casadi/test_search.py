@@ -358,6 +358,7 @@ def test_ipopt_options_override(problem):
     ({"lbfgs_initialization": "scalar9"}, "lbfgs_initialization"),
     ({"random_start_margin": -0.1}, "random_start_margin"),
     ({"min_improvement": -1.0}, "min_improvement"),
+    ({"precompute_policy": 1}, "precompute_policy"),
 ])
 def test_bad_option_is_rejected_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"SearchOptions.{field}"):
