@@ -79,7 +79,7 @@ class SearchOptions:
         Stop a solve once its best predicted return has improved by less than
         ``stall_tolerance`` over the last ``stall_iterations`` IPOPT iterations
         (0: never; the solve runs to ``max_iter``). Such a solve reports status
-        ``"Stalled"``, which counts as success.
+        ``"Stalled"``, which counts as success. Default 25, as in the swing-up study.
     stall_tolerance : float
         Improvement of the predicted return (in reward units) that counts as progress.
     random_start_margin : float
@@ -97,7 +97,9 @@ class SearchOptions:
         limited-memory Hessian between updates. ``"scalar1"`` (IPOPT's default,
         ``sigma = s'y / s's``) or ``"scalar2"`` (``sigma = y'y / s'y``, the usual L-BFGS
         choice: larger, so shorter first trial steps and fewer line-search backtracks), or
-        ``"scalar3"``, ``"scalar4"``, ``"constant"``.
+        ``"scalar3"``, ``"scalar4"``, ``"constant"``. Default ``"scalar2"``: with
+        ``"scalar1"`` the cart-pole searches took 5-7 objective evaluations per iteration
+        (the line search backtracking), with ``"scalar2"`` 1.1-1.5 (issue 22).
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -111,10 +113,19 @@ class SearchOptions:
         instead of letting CasADi run the forward pass a second time inside the
         gradient. It saves one forward pass per accepted point and wastes a reverse pass
         at the first rejected trial point of a line search. The values equal the plain
-        return's up to rounding (about 1e-9 relative, from the compiled routine's
-        derivative branch); on the swing-up study IPOPT took the same path either way
+        return's up to rounding (from the compiled routine's derivative branch: about
+        1e-9 relative on the swing-up, up to 8e-8 in the cart-pole transfer runs, where
+        the variance sums cancel more); on the swing-up study IPOPT took the same path either way
         (bit-identical policies and rewards on seeds 0-9). Ignored with
         ``hessian="exact"``, which needs CasADi's own derivatives.
+    precompute_policy : bool
+        Compute the policy's theta-only part (the RBF network's N x N solve) once per
+        return instead of in each of the H steps
+        (:func:`~tk_casadi.rollout.build_return_function`): about 10 ms less per return +
+        gradient with 50 RBFs and H = 40 (0.0285 -> 0.0178 s at n = 40). The return is
+        bit-identical, the gradient equal to rounding, but that moves IPOPT's path (a
+        cart-pole run ended with other rewards), so it is off until a 10-seed check
+        shows that learning is not worse (issue 22).
     """
 
     max_iter: int = 60
@@ -127,14 +138,15 @@ class SearchOptions:
     use_kernel: bool = True
     random_starts: int = 0
     workers: int = 1
-    stall_iterations: int = 0
+    stall_iterations: int = 25
     stall_tolerance: float = 1e-2
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
-    lbfgs_initialization: str = "scalar1"
+    lbfgs_initialization: str = "scalar2"
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
+    precompute_policy: bool = False
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -145,7 +157,8 @@ class SearchOptions:
         f.choice("hessian", ("limited-memory", "exact"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
-        f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient")
+        f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
+                  "precompute_policy")
         f.instance("ipopt_options", dict)
         f.require(all(isinstance(k, str) for k in self.ipopt_options),
                   f"must have string keys, got {self.ipopt_options!r}", field="ipopt_options")
@@ -354,8 +367,9 @@ class PolicySearch:
         self.policy = policy
         self.spec = spec
         D = spec.state_dim
-        self.return_function = build_return_function(data, policy, spec,
-                                                     use_kernel=self.options.use_kernel)
+        self.return_function = build_return_function(
+            data, policy, spec, use_kernel=self.options.use_kernel,
+            precompute_policy=self.options.precompute_policy)
         theta = ca.MX.sym("theta", policy.n_params)
         p = ca.MX.sym("p", D + D * D)  # initial mean and covariance
         # inlined, so that IPOPT's gradient evaluation reuses the forward sweep of f
