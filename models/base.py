@@ -27,12 +27,14 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import NonFiniteStateError, PhysicsError, PlantInputError
-from tk_casadi.plant import SaturatingReward, augment_angles
+from tk_casadi.plant import PlantEvent, SaturatingReward, StateLimit, augment_angles
 
 __all__ = [
     "Plant",
+    "PlantEvent",
     "PlantInputError",
     "SaturatingReward",
+    "StateLimit",
     "SymbolicPlant",
     "augment_angles",
     "rk4_step",
@@ -58,6 +60,11 @@ class Plant(abc.ABC):
     target : (D,) array, the target state (only the dimensions the reward uses matter)
     reward_spec : SaturatingReward
     params : the frozen dataclass of physical parameters the plant was built from
+    state_limits : tuple of StateLimit, where the state must stay (a rail's ends, the
+        ground); empty by default
+    events : list of PlantEvent, recorded since the last :meth:`reset`: one per control
+        step in which a state limit was reached (at the step's end, or at any moment during
+        it that the subclass reports through :meth:`_limit_reached`)
     """
 
     name: str
@@ -74,8 +81,12 @@ class Plant(abc.ABC):
     reward_spec: SaturatingReward
     params: object
 
+    state_limits: tuple[StateLimit, ...] = ()
+    events: list[PlantEvent] | tuple = ()
+
     _state: np.ndarray | None = None
     _failure: str | None = None
+    _steps: int = 0
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -105,6 +116,8 @@ class Plant(abc.ABC):
         x = self.sample_initial_state(rng) if x0 is None else self.check_state(x0)
         self._failure = None
         self._state = self._set_state(x)
+        self.events: list[PlantEvent] = []
+        self._steps = 0
         return self.state
 
     def step(self, u: np.ndarray) -> np.ndarray:
@@ -128,6 +141,7 @@ class Plant(abc.ABC):
         if self._state is None:
             raise RuntimeError(f"{self.name}: call reset(rng) before step(u)")
         u = self.clip_action(u)
+        self._reached: dict[int, str] = {}
         try:
             x_next = np.asarray(self._advance(self._state, u), dtype=float).reshape(-1)
         except PhysicsError as exc:
@@ -140,7 +154,24 @@ class Plant(abc.ABC):
                 f"previous state {self._state}"
             )
         self._state = x_next
+        self._steps += 1
+        self._record_limits(x_next)
         return self.state
+
+    def _limit_reached(self, k: int, detail: str) -> None:
+        """For :meth:`_advance`: ``state_limits[k]`` was reached during the step (e.g. at a
+        simulator sub-step), although the state at the step's end may be back inside."""
+        self._reached.setdefault(k, detail)
+
+    def _record_limits(self, x: np.ndarray) -> None:
+        """One :class:`PlantEvent` per limit reached in the step just taken."""
+        for k, lim in enumerate(self.state_limits):
+            detail = self._reached.get(k)
+            if detail is None and lim.violated(x):
+                detail = (f"{self.state_names[lim.index]} = {x[lim.index]:.4g} outside "
+                          f"[{lim.lower:g}, {lim.upper:g}] at the end of the step")
+            if detail is not None:
+                self.events.append(PlantEvent(self._steps, lim.name, detail))
 
     def check_state(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float).reshape(-1)

@@ -80,7 +80,7 @@ from tk_casadi.errors import (
 )
 from tk_casadi.gp import GPModel
 from tk_casadi.learner import LearningLog
-from tk_casadi.plant import Plant
+from tk_casadi.plant import Plant, params_identity
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
 from tk_casadi.results import file_sha256, json_sha256, read_json, versions
 from tk_casadi.rollout import DynamicsData, RolloutSpec, build_step_function
@@ -195,7 +195,7 @@ class PlantInfo:
         spec = RolloutSpec.from_plant(plant, horizon=1)
         params = getattr(plant, "params", None)
         if dataclasses.is_dataclass(params):
-            params = dataclasses.asdict(params)
+            params = params_identity(params)
         return cls(name=plant.name, state_names=plant.state_names,
                    action_names=plant.action_names, action_low=plant.action_low,
                    action_high=plant.action_high, dt=plant.dt,

@@ -13,10 +13,18 @@ Conventions
 * angles listed in ``angle_indices`` are seen by models and policies as ``(sin, cos)``
   pairs appended after the raw state in the order of ``angle_indices`` (PILCO's ``gTrig``
   order), see :func:`augment_angles`.
+
+Optional attributes (read with ``getattr`` and a default, so a plant without them still
+satisfies the protocol): ``state_limits``, a tuple of :class:`StateLimit` (where the state
+must stay: a rail's ends, the ground), and ``events``, a list of :class:`PlantEvent`
+recorded since the last ``reset`` (e.g. the cart hitting its rail). The learner turns the
+limits into chance constraints only when asked (:mod:`tk_casadi.constraints`) and copies
+the events into each episode's record.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -24,7 +32,8 @@ import numpy as np
 
 from tk_casadi.validation import Fields, check_finite
 
-__all__ = ["Plant", "SaturatingReward", "augment_angles"]
+__all__ = ["Plant", "PlantEvent", "SaturatingReward", "StateLimit", "augment_angles",
+           "params_identity"]
 
 
 def augment_angles(x, angle_indices: tuple[int, ...]) -> np.ndarray:
@@ -46,6 +55,23 @@ def augment_angles(x, angle_indices: tuple[int, ...]) -> np.ndarray:
     ang = x[..., idx]
     pairs = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(*x.shape[:-1], 2 * len(idx))
     return np.concatenate([x, pairs], axis=-1)
+
+
+def params_identity(params) -> dict:
+    """A plant's parameter dataclass as a dict for result files and their configuration
+    hashes: :func:`dataclasses.asdict`, except that fields the dataclass lists in its
+    ``LATER_FIELDS`` class attribute (``{name: default}``, fields added after result files
+    existed) are left out while at that default. So a file written before a field existed
+    stays valid for runs that do not use it, and ``models.load(name, **identity)`` still
+    rebuilds the same plant. Anything that is not a dataclass gives ``{}``.
+    """
+    if not dataclasses.is_dataclass(params) or isinstance(params, type):
+        return {}
+    d = dataclasses.asdict(params)
+    for name, default in getattr(type(params), "LATER_FIELDS", {}).items():
+        if name in d and d[name] == default:
+            del d[name]
+    return d
 
 
 @dataclass(frozen=True)
@@ -78,6 +104,61 @@ class SaturatingReward:
     def W(self) -> np.ndarray:
         """``C^T C / width^2`` on the augmented state, shape (D + 2A, D + 2A)."""
         return self.C.T @ self.C / self.width**2
+
+
+@dataclass(frozen=True)
+class StateLimit:
+    """A physical limit of one state entry, ``lower <= x[index] <= upper``.
+
+    What a plant states about itself (its rail ends, the ground); the risk with which a
+    learner plans to respect it belongs to the learner
+    (:class:`tk_casadi.constraints.StateBound`).
+
+    Attributes
+    ----------
+    index : int, the state entry (0-based)
+    lower, upper : float, the limits in the state's units (``-inf`` / ``inf``: none on that
+        side; at least one finite, ``lower < upper``)
+    name : str, what the limit is (``"track_limit"``, ``"ground"``); also the ``kind`` of the
+        :class:`PlantEvent` recorded when the plant reaches it
+    """
+
+    index: int
+    lower: float = -np.inf
+    upper: float = np.inf
+    name: str = "state_limit"
+
+    def __post_init__(self) -> None:
+        f = Fields(self)
+        f.integer("index", minimum=0)
+        f.real("lower", "upper", finite=False)
+        f.require(np.isfinite(self.lower) or np.isfinite(self.upper),
+                  f"needs a finite lower or upper limit, got [{self.lower}, {self.upper}]")
+        f.require(self.lower < self.upper,
+                  f"lower must be below upper, got [{self.lower}, {self.upper}]")
+        f.require(isinstance(self.name, str) and self.name != "",
+                  f"must be a non-empty string, got {self.name!r}", field="name")
+
+    def violated(self, x) -> bool:
+        """Whether state ``x`` (D,) lies outside the limit."""
+        v = float(np.asarray(x, dtype=float).reshape(-1)[self.index])
+        return bool(v < self.lower or v > self.upper)
+
+
+@dataclass(frozen=True)
+class PlantEvent:
+    """Something that happened in a plant during an episode (recorded in ``plant.events``).
+
+    Attributes
+    ----------
+    step : int, the control step (1-based: step ``t`` leads from ``x_{t-1}`` to ``x_t``)
+    kind : str, e.g. the :attr:`StateLimit.name` of the limit that was reached
+    detail : str, a human-readable account (values and units)
+    """
+
+    step: int
+    kind: str
+    detail: str = ""
 
 
 @runtime_checkable

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import PhysicsError
-from tk_casadi.plant import SaturatingReward
+from tk_casadi.plant import SaturatingReward, StateLimit
 from tk_casadi.validation import Fields
 
 __all__ = [
@@ -316,6 +316,13 @@ class AircraftMixin:
     #: flipped, and integrating on through the singularity drives the roll and yaw rates
     #: to 1e13 within a step (a learned helicopter policy, tumbling on the ground).
     min_cos_pitch: float = 0.1
+    #: The ground as a state limit, ``z >= min_altitude`` [m] (``state_limits``; a
+    #: ``"ground"`` event each step that ends below it). The craft rests at ``z = 0`` on its
+    #: contact spring, compressed 0.44 mm by its weight (``gravity / contact_frequency**2``);
+    #: the spring's free oscillation reaches ``v / contact_frequency`` below the ground after
+    #: a touchdown at ``v`` m/s, 2 cm at 3 m/s. So the limit excludes hard landings and
+    #: crashes, not resting or a gentle touchdown.
+    min_altitude: float = -0.02
 
     def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x_next = super()._advance(x, u)
@@ -341,3 +348,5 @@ class AircraftMixin:
         self.initial_cov = spec["initial_cov"]
         self.target = spec["target"]
         self.reward_spec = SaturatingReward(spec["C"], float(params.reward_width))
+        self.state_limits = (StateLimit(STATE_NAMES.index("z"), lower=self.min_altitude,
+                                        name="ground"),)

@@ -21,6 +21,11 @@ Conventions
   wrapping seam; models see ``(sin theta, cos theta)`` through ``angle_indices = (2,)``.
 * Action: one channel ``u`` in ``[-1, 1]``; the horizontal force on the cart is
   ``u * max_force`` (N). Out-of-range actions are clipped by :meth:`Plant.step`.
+* Track: unbounded by default (the paper's ``x`` is); with ``track_limit = L`` the
+  dm-control plant has its rail back, ``|x| <= L`` enforced by MuJoCo's joint limit
+  (the suite's soft limit), each step in which the cart reaches it recorded as a
+  ``"track_limit"`` :class:`~tk_casadi.plant.PlantEvent`, and the plant states the limit
+  in ``state_limits``.
 * Episode: ``dt = 0.1`` s, 40 steps (4 s). Initial state ``N(0, initial_std**2 I)``: at rest
   hanging down, ``initial_std = 0.1`` as PILCO's ``S0 = diag([0.1 0.1 0.1 0.1].^2)``.
 * Reward (paper eq. 10): ``r = exp(-d^2 / (2 w^2))`` with ``d`` the distance of the pole tip
@@ -42,14 +47,15 @@ from __future__ import annotations
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from typing import ClassVar
 
 import casadi as ca
 import numpy as np
 
 from models.base import Plant, SymbolicPlant
 from models.registry import register
-from tk_casadi.errors import PhysicsError
-from tk_casadi.plant import SaturatingReward
+from tk_casadi.errors import OptionError, PhysicsError
+from tk_casadi.plant import SaturatingReward, StateLimit
 from tk_casadi.validation import Fields
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -100,6 +106,10 @@ class CartPoleParams:
         Width ``w`` (m) of the saturating reward on the tip distance.
     initial_std : float
         Standard deviation of every state entry in the initial-state distribution.
+    track_limit : float or None
+        Half length ``L`` of the rail in m: the cart stays in ``|x| <= L`` (None: no rail,
+        the paper's unbounded ``x``). Only the dm-control plant simulates the rail (the
+        suite's own is ``L = 1.8``).
     """
 
     cart_mass: float = 0.5
@@ -113,11 +123,17 @@ class CartPoleParams:
     substeps: int = 10
     reward_width: float = 0.25
     initial_std: float = 0.1
+    track_limit: float | None = None
+
+    #: fields added after result files existed, left out of their configuration while at
+    #: these defaults (:func:`tk_casadi.plant.params_identity`)
+    LATER_FIELDS: ClassVar[dict] = {"track_limit": None}
 
     def __post_init__(self) -> None:
         f = Fields(self)
         f.real("cart_mass", "pole_mass", "pole_length", "max_force", "dt", "reward_width",
                "initial_std", above=0.0)
+        f.real("track_limit", above=0.0, optional=True)
         f.real("friction", "gravity", minimum=0.0)
         f.integer("episode_steps", "substeps", minimum=1)
 
@@ -199,6 +215,8 @@ def _setup(plant: Plant, name: str, p: CartPoleParams) -> None:
     C = np.array([[1.0, 0.0, 0.0, 0.0, l, 0.0],
                   [0.0, 0.0, 0.0, 0.0, 0.0, -l]])
     plant.reward_spec = SaturatingReward(C, p.reward_width)
+    plant.state_limits = (() if p.track_limit is None else
+                          (StateLimit(0, -p.track_limit, p.track_limit, "track_limit"),))
 
 
 @register("cartpole_symbolic", CartPoleParams,
@@ -213,6 +231,9 @@ class CartPoleSymbolic(SymbolicPlant):
 
     def __init__(self, params: CartPoleParams | None = None) -> None:
         p = CartPoleParams() if params is None else params
+        if p.track_limit is not None:
+            raise OptionError(f"cartpole_symbolic: track_limit = {p.track_limit} needs the "
+                              "rail, which only the MuJoCo plant 'cartpole' simulates")
         _setup(self, "cartpole_symbolic", p)
         self.substeps = p.substeps
 
@@ -230,7 +251,11 @@ def cartpole_mjcf(p: CartPoleParams) -> tuple[str, dict[str, bytes]]:
       RK4 as in the suite, gravity ``p.gravity``;
     * slider: no joint limits (the paper's ``x`` is unbounded; the suite's +-1.8 m rail is
       a soft constraint), damping ``p.friction`` (viscous cart friction); contacts are
-      already disabled in the suite model, so the rail is contact-free;
+      already disabled in the suite model, so the rail is contact-free. With
+      ``p.track_limit = L`` the rail is back: the slider is limited to ``[-L, L]`` with the
+      suite's soft limit (``solreflimit = "0.08 1"``: a critically damped spring with a 0.08
+      s time constant, so a fast cart overshoots the end by a few cm before it is stopped),
+      and the two rail geoms (visual only) are cut to the same length;
     * cart geom mass ``p.cart_mass``;
     * pole: hinge damping 0 (PILCO's pivot is frictionless; the suite uses 2e-6), geom
       length ``p.pole_length`` (visual only) and an explicit ``<inertial>``: mass
@@ -261,9 +286,20 @@ def cartpole_mjcf(p: CartPoleParams) -> tuple[str, dict[str, bytes]]:
     pole_geom.set("fromto", f"0 0 0 0 0 {p.pole_length!r}")
 
     slider = root.find(".//joint[@name='slider']")
-    for attr in ("range", "solreflimit"):
-        slider.attrib.pop(attr, None)
-    slider.set("limited", "false")
+    if p.track_limit is None:
+        for attr in ("range", "solreflimit"):
+            slider.attrib.pop(attr, None)
+        slider.set("limited", "false")
+    else:
+        L = p.track_limit
+        slider.set("limited", "true")
+        slider.set("range", f"{-L!r} {L!r}")
+        slider.set("solreflimit", "0.08 1")  # the suite's own value, written out
+        half_cart = float(root.find(".//geom[@name='cart']").get("size").split()[0])
+        for name in ("rail1", "rail2"):
+            geom = root.find(f".//geom[@name='{name}']")
+            radius = geom.get("size").split()[0]
+            geom.set("size", f"{radius} {L + half_cart!r}")
     slider.set("damping", repr(p.friction))
     slider.set("armature", "0")
 
@@ -341,7 +377,16 @@ class CartPoleMujoco(Plant):
             self._set_state(x)
         self.physics.set_control(u)
         try:
-            self.physics.step(self._n_sub)
+            if self.params.track_limit is None:
+                self.physics.step(self._n_sub)
+            else:  # one MuJoCo step at a time, to see the cart reach the rail between them
+                L = self.params.track_limit
+                for k in range(self._n_sub):
+                    self.physics.step()
+                    if abs(data.qpos[0]) > L:
+                        self._limit_reached(0, f"x = {data.qpos[0]:.4g} m beyond the track "
+                                               f"limit {L:g} m (sub-step {k + 1} of "
+                                               f"{self._n_sub})")
         except dm_control_PhysicsError as exc:
             # dm-control has reset the simulator (to the upright pole, reward 1): the
             # state it now holds is not a result of this step, so nothing may read it

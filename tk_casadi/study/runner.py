@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tk_casadi.errors import DataError, OptionError, StudyFolderError
+from tk_casadi.plant import params_identity
 from tk_casadi.results import config_hash, load_result, read_json, to_jsonable, write_result
 from tk_casadi.study.config import LearnedSource, StoredSource, StudyConfig, Target
 from tk_casadi.study.executors import DaskExecutor, LocalExecutor
@@ -257,7 +258,7 @@ def _target_plant_params(config: StudyConfig, target: Target, source) -> dict:
 
     base = dict(source.plant_params) if target.plant == config.plant else {}
     plant = models.load(target.plant, **{**base, **target.params})
-    return dataclasses.asdict(plant.params)
+    return params_identity(plant.params)
 
 
 def _target_options(config: StudyConfig, source):

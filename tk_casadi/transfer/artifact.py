@@ -50,6 +50,7 @@ from tk_casadi.errors import (
     OptionTypeError,
 )
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
+from tk_casadi.plant import params_identity
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
 from tk_casadi.results import file_sha256, json_sha256, versions
 
@@ -214,7 +215,7 @@ def source_from_log(log: LearningLog, seed: int | None = None) -> SourceArtifact
     policy_class, n_basis = _policy_fields(log.policy)
     params = log.plant_params
     if dataclasses.is_dataclass(params):
-        params = dataclasses.asdict(params)
+        params = params_identity(params)
     opts = {} if log.options is None else log.options.identity()
     return SourceArtifact(
         inputs=inputs, targets=targets, episode=episode, episode_rewards=log.rewards,

@@ -16,6 +16,7 @@ import numpy as np
 from tk_casadi.errors import DataError
 from tk_casadi.gp import GPFitOptions
 from tk_casadi.learner import EpisodeRecord, Learner, LearnerOptions, LearningLog
+from tk_casadi.plant import params_identity
 from tk_casadi.results import versions
 from tk_casadi.rollout import RolloutSpec
 from tk_casadi.search import SearchOptions
@@ -193,7 +194,7 @@ def run_transfer(plant, source: SourceArtifact, algorithm: str, episodes: int, s
     config = {
         "algorithm": algorithm, "seed": seed, "episodes": episodes,
         "plant": plant.name,
-        "plant_params": dataclasses.asdict(params) if dataclasses.is_dataclass(params) else {},
+        "plant_params": params_identity(params),
         "options": opts.identity(),
         "source": {"plant": source.plant_name, "plant_params": source.plant_params,
                    "seed": source.seed, "m": source.m},
