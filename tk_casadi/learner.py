@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from tk_casadi.constraints import StateBound
 from tk_casadi.errors import (
     DataError,
     EpisodeWarning,
@@ -35,7 +36,7 @@ from tk_casadi.gp import (
     fit_gp,
     fit_sparse_gp,
 )
-from tk_casadi.plant import Plant
+from tk_casadi.plant import Plant, PlantEvent
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy, fit_to_demonstrations
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions
@@ -118,6 +119,11 @@ class LearnerOptions:
         starts from ``N(m0, S0)`` (> 0; 1: the plant's own distribution, as PILCO). Above
         1 the policy is optimised over a wider set of initial states than it will meet;
         the recorded predicted returns are then those of the wider distribution.
+    constraints : tuple of StateBound
+        Chance constraints on the predicted states that every policy search keeps
+        (:class:`tk_casadi.constraints.StateBound`; e.g.
+        ``tk_casadi.constraints.bounds_from_plant(plant)`` for the limits the plant
+        states). Empty (default): the search has bounds on the policy parameters only.
     """
 
     episodes: int = 5
@@ -134,6 +140,7 @@ class LearnerOptions:
     n_inducing: int = 300
     sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
     planning_std_scale: float = 1.0
+    constraints: tuple[StateBound, ...] = ()
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -157,6 +164,11 @@ class LearnerOptions:
         f.integer("n_inducing", minimum=1)
         f.instance("sparse_gp", SparseGPFitOptions)
         f.real("planning_std_scale", above=0.0)
+        f.require(isinstance(self.constraints, (tuple, list))
+                  and all(isinstance(b, StateBound) for b in self.constraints),
+                  f"must be a tuple of StateBound, got {self.constraints!r}",
+                  field="constraints")
+        object.__setattr__(self, "constraints", tuple(self.constraints))
         f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
                   f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
                   "(a sparse GP needs fewer inducing inputs than training points)",
@@ -188,6 +200,7 @@ LATER_OPTIONS = {
     "gp.hessian": "limited-memory",
     "sparse_gp.gp.hessian": "limited-memory",
     "search.value_with_gradient": True,
+    "constraints": (),
 }
 
 
@@ -221,6 +234,13 @@ class EpisodeRecord:
         means and variances at ``t = 1..H`` for the policy run (None without a search)
     search_trace : list of arrays, the predicted return at every IPOPT iterate of each
         solve of the search (empty without a search)
+    events : tuple of PlantEvent, what the plant recorded during the episode (``plant.events``
+        after it: e.g. each step in which the cart reached its rail); empty for a plant that
+        records none
+    search_feasible : bool, ``SearchResult.feasible``: whether the policy run keeps the
+        search's chance constraints on this episode's model (True without constraints)
+    search_constraint_violation : float, ``SearchResult.constraint_violation`` (NaN without
+        constraints)
     """
 
     episode: int
@@ -246,6 +266,9 @@ class EpisodeRecord:
     predicted_means: np.ndarray | None = None
     predicted_variances: np.ndarray | None = None
     search_trace: list[np.ndarray] = field(default_factory=list)
+    events: tuple[PlantEvent, ...] = ()
+    search_feasible: bool = True
+    search_constraint_violation: float = float("nan")
 
     @property
     def plant_failed(self) -> bool:
@@ -375,6 +398,11 @@ def initial_input_distribution(spec: RolloutSpec, m0: np.ndarray, s0: np.ndarray
     ma, sa = augmented_moments(spec, m0, s0)
     mi = list(spec.model_inputs)
     return ma[mi], sa[np.ix_(mi, mi)]
+
+
+def _events(plant: Plant) -> tuple[PlantEvent, ...]:
+    """The events the plant recorded in the episode just run (none if it records none)."""
+    return tuple(getattr(plant, "events", ()) or ())
 
 
 def _real_only(inputs: np.ndarray, targets: np.ndarray, episode: int) -> TrainingData:
@@ -549,7 +577,7 @@ class Learner:
                              reward=float(R.sum()), predicted_return=float("nan"), n_real=0,
                              n_prototypes=0, fit_seconds=0.0, search_seconds=0.0,
                              interaction_seconds=time.perf_counter() - t0, search_status="",
-                             states=X, actions=U, rewards=R)
+                             states=X, actions=U, rewards=R, events=_events(plant))
         else:
             theta = np.asarray(theta0, float).reshape(-1)
             if theta.size != self.policy.n_params:
@@ -560,7 +588,7 @@ class Learner:
                          predicted_return=float("nan"), n_real=0, n_prototypes=0,
                          fit_seconds=0.0, search_seconds=0.0,
                          interaction_seconds=time.perf_counter() - t0, search_status="",
-                         states=X, actions=U, rewards=R)
+                         states=X, actions=U, rewards=R, events=_events(plant))
 
         model = None
         log_hyp = None
@@ -588,7 +616,7 @@ class Learner:
             t_fit = time.perf_counter() - t0
             t0 = time.perf_counter()
             search = PolicySearch(DynamicsData.from_model(model), self.policy, spec,
-                                  o.search)
+                                  o.search, constraints=o.constraints)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SearchWarning)  # status is recorded below
                 res = search.solve(theta, m0, s0, rng)
@@ -609,7 +637,9 @@ class Learner:
                          search_initial_return=res.initial_return,
                          search_start_returns=res.start_returns,
                          predicted_means=np.array(means).T,
-                         predicted_variances=np.array(variances).T, search_trace=res.trace)
+                         predicted_variances=np.array(variances).T, search_trace=res.trace,
+                         events=_events(plant), search_feasible=res.feasible,
+                         search_constraint_violation=res.constraint_violation)
         return LearningLog(plant_name=plant.name, records=records, policy=self.policy,
                            theta=theta, model=model, spec=self.spec, options=o,
                            plant_params=getattr(plant, "params", None))

@@ -14,6 +14,16 @@ the same 40 searches): median search 9.7 -> 6.9 s, with bit-identical policies a
 
 IPOPT failures (restoration failure, NaN, iteration or time limit) never raise: the best
 iterate seen (recorded by an iteration callback) is kept and the status is reported.
+
+With ``constraints`` (chance constraints on the predicted states,
+:class:`tk_casadi.constraints.StateBound`) the NLP gets inequality rows ``g <= 0`` built
+from the same rollout's per-step means and variances, with their Jacobians from the same
+graph (one sweep for the value and the Jacobian of ``[f; g]``,
+:class:`tk_casadi.constraints.ConstrainedSweep`). An infeasible start is IPOPT's to handle
+(its filter line search and, when that stalls, its feasibility restoration phase). The
+best iterate is then the best *feasible* one (``g <= constr_viol_tol``, IPOPT's own
+tolerance, 1e-4 by default); a search that saw no feasible point returns the least
+infeasible one with ``SearchResult.feasible = False`` and a :class:`SearchWarning`.
 """
 
 from __future__ import annotations
@@ -22,11 +32,18 @@ import multiprocessing
 import time
 import traceback
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
+from tk_casadi.constraints import (
+    ConstrainedSweep,
+    StateBound,
+    nlp_constraints,
+    step_constraints,
+)
 from tk_casadi.errors import DataError, OptionError, SearchWarning
 from tk_casadi.policy import Policy
 from tk_casadi.rollout import (
@@ -182,6 +199,15 @@ class SearchResult:
         the random starts, then the restarts; -1 if ``theta`` is the starting point (no
         solve beat it, or not by ``min_improvement``)
     start_returns : list of float, the predicted return each solve ended with
+    feasible : bool, whether ``theta`` meets the search's chance constraints (True without
+        constraints); False only when no iterate of any solve, nor the start, met them
+    constraint_violation : float, the largest per-step constraint value at ``theta``
+        (:func:`tk_casadi.constraints.step_constraints`, in the state's units; <= 0 when
+        every step keeps its bound, up to IPOPT's ``constr_viol_tol``); NaN without
+        constraints
+    phase_one_iterations : int, IPOPT iterations spent over all solves in the phase one
+        that first makes an infeasible start feasible (:meth:`PolicySearch.solve`); they
+        are not in ``iterations``
     """
 
     theta: np.ndarray
@@ -198,6 +224,9 @@ class SearchResult:
     cpu_time: float = 0.0
     best_start: int = 0
     start_returns: list[float] = field(default_factory=list)
+    feasible: bool = True
+    constraint_violation: float = float("nan")
+    phase_one_iterations: int = 0
 
 
 @dataclass
@@ -213,6 +242,9 @@ class _Solve:
     gradient_evaluations: int
     trace: np.ndarray
     cpu_time: float
+    feasible: bool = True
+    violation: float = float("nan")  # largest NLP constraint row at theta
+    phase_one_iterations: int = 0
 
 
 class _BestIterate(ca.Callback):
@@ -264,6 +296,89 @@ class _BestIterate(ca.Callback):
             self.stalled = True
             return [1]  # IPOPT stops with User_Requested_Stop
         return [0]
+
+
+class _PhaseOneStop(ca.Callback):
+    """Iteration callback of the phase one: remembers the least violating iterate and stops
+    IPOPT once the largest constraint row is ``margin`` inside its bound."""
+
+    def __init__(self, nx: int, np_: int, margin: float) -> None:
+        ca.Callback.__init__(self)
+        self.nx, self.np_, self.margin = nx, np_, margin
+        self.reset()
+        self.construct("phase_one_stop", {})
+
+    def reset(self) -> None:
+        self.best_f = np.inf
+        self.best_x: np.ndarray | None = None
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        n = ca.nlpsol_out(i)
+        size = {"f": 1, "x": self.nx, "lam_x": self.nx, "g": 0, "lam_g": 0,
+                "lam_p": self.np_}[n]
+        return ca.Sparsity.dense(size, 1)
+
+    def eval(self, arg):
+        f = float(arg[1])
+        if np.isfinite(f) and f < self.best_f:
+            self.best_f, self.best_x = f, np.array(arg[0]).reshape(-1)
+        return [1 if self.best_f <= -self.margin else 0]
+
+
+class _BestFeasibleIterate(_BestIterate):
+    """:class:`_BestIterate` over the feasible iterates only (largest constraint row
+    ``<= tol``); it also remembers the least infeasible iterate, for a solve that never
+    becomes feasible. The stall rule counts only feasible progress."""
+
+    def __init__(self, nx: int, ng: int, np_: int, stall_iterations: int = 0,
+                 stall_tolerance: float = 0.0, tol: float = 1e-4) -> None:
+        self.tol = tol
+        super().__init__(nx, ng, np_, stall_iterations, stall_tolerance)
+
+    def reset(self) -> None:
+        super().reset()
+        self.least_violation = np.inf
+        self.least_violating_x: np.ndarray | None = None
+        self.least_violating_f = np.nan
+        self.best_violation = np.nan  # largest constraint row at best_x
+
+    def eval(self, arg):
+        g = np.array(arg[2], dtype=float).reshape(-1)
+        violation = float(g.max()) if g.size else -np.inf
+        f = float(arg[1])
+        if np.isfinite(violation) and violation <= self.tol or g.size == 0:
+            before = self.best_f
+            stop = super().eval(arg)
+            if self.best_f < before:
+                self.best_violation = violation
+            return stop
+        if np.isfinite(f) and violation < self.least_violation:
+            self.least_violation = violation
+            self.least_violating_x = np.array(arg[0]).reshape(-1)
+            self.least_violating_f = f
+        # an infeasible iterate is never the best one, nor progress for the stall rule
+        stop = super().eval([arg[0], ca.DM(np.inf)] + list(arg[2:]))
+        self.trace[-1] = f
+        return stop
+
+
+#: phase one (an infeasible start): stop once the largest constraint row is this far inside
+#: its bound (rows of smooth-max bounds are in standard deviations, others in state units)
+PHASE_ONE_MARGIN = 0.1
+#: width of the smooth maximum over several NLP rows that the phase one minimises
+PHASE_ONE_SMOOTHING = 0.05
 
 
 def _key(*xs) -> bytes:
@@ -346,23 +461,42 @@ class PolicySearch:
     policy : Policy
     spec : RolloutSpec
     options : SearchOptions
+    constraints : sequence of StateBound, chance constraints on the predicted states at
+        every step of the horizon (none by default: the NLP has bounds on ``theta`` only)
+    return_function : optional ``(theta, m0, s0) -> (J, means (D, H), variances (D, H))``
+        to search on instead of the GP rollout built from ``data`` (which may then be
+        None), e.g. a closed-form test problem
     """
 
-    def __init__(self, data: DynamicsData, policy: Policy, spec: RolloutSpec,
-                 options: SearchOptions | None = None) -> None:
+    def __init__(self, data: DynamicsData | None, policy: Policy, spec: RolloutSpec,
+                 options: SearchOptions | None = None,
+                 constraints: Sequence[StateBound] = (),
+                 return_function: ca.Function | None = None) -> None:
         self.options = options or SearchOptions()
         self.policy = policy
         self.spec = spec
         D = spec.state_dim
-        self.return_function = build_return_function(data, policy, spec,
-                                                     use_kernel=self.options.use_kernel)
+        self.constraints = tuple(constraints)
+        for b in self.constraints:
+            if not isinstance(b, StateBound):
+                raise OptionError(f"constraints must be StateBound objects, got "
+                                  f"{type(b).__name__}")
+            b.check_state_dim(D)
+        if return_function is not None:
+            self.return_function = return_function
+        else:
+            self.return_function = build_return_function(data, policy, spec,
+                                                         use_kernel=self.options.use_kernel)
         theta = ca.MX.sym("theta", policy.n_params)
         p = ca.MX.sym("p", D + D * D)  # initial mean and covariance
         # inlined, so that IPOPT's gradient evaluation reuses the forward sweep of f
-        J = self.return_function.call([theta, p[:D], ca.reshape(p[D:], D, D)], True, False)[0]
+        rollout = self.return_function.call([theta, p[:D], ca.reshape(p[D:], D, D)], True,
+                                            False)
+        J = rollout[0]
         self._objective = ca.Function("objective", [theta, p], [J])
         o = self.options
-        if o.value_with_gradient and o.hessian == "limited-memory":
+        if (o.value_with_gradient and o.hessian == "limited-memory"
+                and not self.constraints):
             # the gradient with respect to [theta; p] in one reverse sweep
             g = ca.gradient(-J, ca.vertcat(theta, p))
             self._sweep: _SharedSweep | None = _SharedSweep(
@@ -374,6 +508,16 @@ class PolicySearch:
             f_nlp = -J
         self._recorder = _BestIterate(policy.n_params, 0, D + D * D, o.stall_iterations,
                                       o.stall_tolerance)
+        nlp = {"x": theta, "p": p, "f": f_nlp}
+        self._g_bounds: dict = {}
+        if self.constraints:
+            nlp["f"], nlp["g"] = self._constrained_nlp(theta, p, J, rollout)
+            ng = nlp["g"].size1()
+            self._g_bounds = {"lbg": np.full(ng, -np.inf), "ubg": np.zeros(ng)}
+            self.feasibility_tol = float(o.ipopt_options.get("constr_viol_tol", 1e-4))
+            self._recorder = _BestFeasibleIterate(policy.n_params, ng, D + D * D,
+                                                  o.stall_iterations, o.stall_tolerance,
+                                                  self.feasibility_tol)
         opts = {
             "ipopt.max_iter": o.max_iter,
             "ipopt.max_wall_time": float(o.max_wall_time),
@@ -406,9 +550,71 @@ class PolicySearch:
             # iterations (returns 7.1 -> 1e-4) and sometimes never came back
             opts["ipopt.watchdog_shortened_iter_trigger"] = 0
         opts.update({f"ipopt.{k}": v for k, v in o.ipopt_options.items()})
-        self.solver = ca.nlpsol("policy_search", "ipopt", {"x": theta, "p": p, "f": f_nlp},
-                                opts)
+        self.solver = ca.nlpsol("policy_search", "ipopt", nlp, opts)
         self.lbx, self.ubx = policy.bounds()
+        self._ipopt_opts = opts
+        self._phase_one_solver = None
+
+    def _constrained_nlp(self, theta, p, J, rollout):
+        """The NLP's objective and constraint rows (``g <= 0``) from the rollout's per-step
+        means and variances; with the shared sweep, both from one callback whose Jacobian
+        of ``[f; g]`` comes from the same evaluation."""
+        o = self.options
+        G = nlp_constraints(self.constraints, rollout[1], rollout[2])
+        steps = step_constraints(self.constraints, rollout[1], rollout[2])
+        # (J, NLP rows, per-step values) at one point: for the start and the result
+        self._constraint_eval = ca.Function("constraint_values", [theta, p], [J, G, steps])
+        # phase one: the smooth maximum of the NLP rows, minimised without constraints
+        self._phase_one_nlp = {"x": theta, "p": p,
+                               "f": G if G.size1() == 1 else
+                               PHASE_ONE_SMOOTHING * ca.logsumexp(G / PHASE_ONE_SMOOTHING)}
+        self._constrained_sweep: ConstrainedSweep | None = None
+        if o.value_with_gradient and o.hessian == "limited-memory":
+            fg = ca.vertcat(-J, G)
+            self._constrained_sweep = ConstrainedSweep(
+                ca.Function("minus_objective_g", [theta, p], [-J, G]),
+                ca.Function("minus_objective_g_jac", [theta, p],
+                            [-J, G, ca.jacobian(fg, ca.vertcat(theta, p))]))
+            return self._constrained_sweep(theta, p)
+        return -J, G
+
+    def constraint_values(self, theta: np.ndarray, m0: np.ndarray,
+                          s0: np.ndarray) -> np.ndarray:
+        """Every chance constraint's value at every step (K,) for ``theta`` from
+        ``x0 ~ N(m0, s0)``, in the state's units (> 0 where a step breaks its bound; layout
+        of :func:`tk_casadi.constraints.step_constraints`). Empty without constraints."""
+        if not self.constraints:
+            return np.zeros(0)
+        out = self._constraint_eval(self._theta("theta", theta), self._p(m0, s0))
+        return np.array(out[2], dtype=float).reshape(-1)
+
+    def _phase_one(self, x0: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, int]:
+        """Phase one: minimise the largest constraint row (a smooth maximum of the rows)
+        from an infeasible ``x0`` without constraints, until it is ``PHASE_ONE_MARGIN``
+        inside its bound or IPOPT stops (``max_iter``, convergence to a least-violation
+        point). Returns the least violating iterate and the iterations spent."""
+        if self._phase_one_solver is None:
+            n = self.policy.n_params
+            self._phase_one_stop = _PhaseOneStop(n, self.spec.state_dim * (
+                1 + self.spec.state_dim), PHASE_ONE_MARGIN)
+            opts = dict(self._ipopt_opts, iteration_callback=self._phase_one_stop)
+            self._phase_one_solver = ca.nlpsol("policy_search_phase_one", "ipopt",
+                                               self._phase_one_nlp, opts)
+        self._phase_one_stop.reset()
+        sol = self._phase_one_solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        iters = int(self._phase_one_solver.stats().get("iter_count", 0))
+        x = self._phase_one_stop.best_x
+        if x is None:
+            x = np.array(sol["x"]).reshape(-1)
+        return x, iters
+
+    def _feasibility(self, theta: np.ndarray, p: np.ndarray) -> tuple[bool, float]:
+        """(feasible, largest NLP row) at ``theta``; (True, NaN) without constraints."""
+        if not self.constraints:
+            return True, float("nan")
+        g = np.array(self._constraint_eval(theta, p)[1], dtype=float).reshape(-1)
+        v = float(g.max())
+        return bool(np.isfinite(v) and v <= self.feasibility_tol), v
 
     def expected_return(self, theta: np.ndarray, m0: np.ndarray, s0: np.ndarray) -> float:
         """Predicted return of ``theta`` (P,) from ``x0 ~ N(m0, s0)``.
@@ -439,25 +645,52 @@ class PolicySearch:
 
     def _solve_once(self, theta0: np.ndarray, p: np.ndarray) -> _Solve:
         cpu0 = time.process_time()
-        self._recorder.reset()
         x0 = np.clip(theta0, self.lbx, self.ubx)
-        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        phase_one = 0
+        if self.constraints and not self._feasibility(x0, p)[0]:
+            x0, phase_one = self._phase_one(x0, p)
+        self._recorder.reset()
+        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, **self._g_bounds)
         stats = self.solver.stats()
         x = np.array(sol["x"]).reshape(-1)
         f = float(sol["f"])
         if self._recorder.best_x is not None and not (np.isfinite(f)
                                                       and f <= self._recorder.best_f):
             x, f = self._recorder.best_x, self._recorder.best_f
+        feasible, violation = True, float("nan")
+        if self.constraints:
+            x, f, feasible, violation = self._feasible_choice(sol)
         status = stats.get("return_status", "unknown")
         success = bool(stats.get("success"))
         if self._recorder.stalled and status == "User_Requested_Stop":
             status, success = "Stalled", True
-        return _Solve(theta=x, value=-f, status=status, success=success,
+        return _Solve(theta=x, value=-f, status=status, success=success and feasible,
                       iterations=int(stats.get("iter_count", 0)),
                       evaluations=int(stats.get("n_call_nlp_f", 0)),
                       gradient_evaluations=int(stats.get("n_call_nlp_grad_f", 0)),
                       trace=-np.array(self._recorder.trace),
-                      cpu_time=time.process_time() - cpu0)
+                      cpu_time=time.process_time() - cpu0, feasible=feasible,
+                      violation=violation, phase_one_iterations=phase_one)
+
+    def _feasible_choice(self, sol) -> tuple[np.ndarray, float, bool, float]:
+        """The solve's result under constraints: the best feasible point among IPOPT's
+        final one and the recorded iterates, else the least infeasible of them.
+
+        Returns (theta, objective, feasible, largest NLP row)."""
+        rec = self._recorder
+        x = np.array(sol["x"]).reshape(-1)
+        f = float(sol["f"])
+        g = np.array(sol["g"], dtype=float).reshape(-1)
+        v = float(g.max()) if g.size else -np.inf
+        final_ok = bool(np.isfinite(f) and np.isfinite(v) and v <= self.feasibility_tol)
+        if final_ok and (rec.best_x is None or f <= rec.best_f):
+            return x, f, True, v
+        if rec.best_x is not None:
+            return rec.best_x, rec.best_f, True, rec.best_violation
+        if rec.least_violating_x is not None and not (np.isfinite(f) and np.isfinite(v)
+                                                      and v < rec.least_violation):
+            return rec.least_violating_x, rec.least_violating_f, False, rec.least_violation
+        return x, f, False, v
 
     def random_start(self, rng: np.random.Generator, m0: np.ndarray,
                      s0: np.ndarray) -> np.ndarray:
@@ -504,7 +737,10 @@ class PolicySearch:
 
         The warm start and ``options.random_starts`` fresh random starts are solved
         independently (over ``options.workers`` processes); then ``options.restarts``
-        solves from the best point so far, perturbed. The best predicted return is kept.
+        solves from the best point so far, perturbed. The best predicted return is kept;
+        with constraints, the best among the feasible points (the start included): a feasible
+        point always beats an infeasible one, and of two infeasible ones the less violating
+        wins.
 
         Parameters
         ----------
@@ -523,16 +759,27 @@ class PolicySearch:
         J0 = self.expected_return(theta0, m0, s0)
         best_x, best_J = theta0, J0 if np.isfinite(J0) else -np.inf
         best_status, best_success = "initial point", False
+        feasible0, violation0 = self._feasibility(theta0, p)
+        best_feasible, best_violation = feasible0, violation0
         starts = [theta0] + [self.random_start(rng, m0, s0) for _ in range(o.random_starts)]
         solves = self._run_starts(starts, p)
 
         best_index = -1
 
+        def better(r: _Solve, margin: float) -> bool:
+            if not self.constraints or (r.feasible and best_feasible):
+                return bool(np.isfinite(r.value) and r.value > best_J + margin)
+            if r.feasible != best_feasible:
+                return r.feasible
+            return bool(r.violation < best_violation)  # both infeasible
+
         def keep(i: int, r: _Solve, margin: float = 0.0) -> None:
             nonlocal best_x, best_J, best_status, best_success, best_index
-            if np.isfinite(r.value) and r.value > best_J + margin:
+            nonlocal best_feasible, best_violation
+            if better(r, margin):
                 best_x, best_J, best_status, best_success = r.theta, r.value, r.status, r.success
                 best_index = i
+                best_feasible, best_violation = r.feasible, r.violation
 
         keep(0, solves[0])
         # a random start lands far from the policies the data were gathered with; it has to
@@ -545,7 +792,7 @@ class PolicySearch:
             solves.append(self._solve_once(
                 best_x + o.restart_scale * (np.abs(best_x) + 1) * noise, p))
             keep(len(solves) - 1, solves[-1])
-        if (o.min_improvement > 0 and best_index >= 0 and np.isfinite(J0)
+        if (o.min_improvement > 0 and best_index >= 0 and np.isfinite(J0) and feasible0
                 and best_J <= J0 + o.min_improvement * abs(J0)):
             best_x, best_J, best_index = theta0, J0, -1
             best_status, best_success = "kept the start (gain below min_improvement)", True
@@ -553,6 +800,15 @@ class PolicySearch:
         workers = max(1, min(o.workers, len(starts)))
         cpu = max(sum(r.cpu_time for r in solves[w:len(starts):workers]) for w in range(workers))
         cpu += sum(r.cpu_time for r in solves[len(starts):])
+        violation = float("nan")
+        if self.constraints:
+            violation = float(self.constraint_values(best_x, m0, s0).max())
+            if not best_feasible:
+                best_success = False
+                warnings.warn(f"policy search found no policy that keeps the chance "
+                              f"constraints (start included); returned the least violating "
+                              f"one, whose worst step exceeds its bound by {violation:.4g} "
+                              f"(SearchResult.feasible is False)", SearchWarning, stacklevel=2)
         if not best_success:
             warnings.warn(f"policy search ended with IPOPT status {statuses}; kept the best "
                           f"iterate (expected return {best_J:.4g}, start {J0:.4g})",
@@ -564,7 +820,9 @@ class PolicySearch:
                             evaluations=sum(r.evaluations for r in solves),
                             gradient_evaluations=sum(r.gradient_evaluations for r in solves),
                             trace=[r.trace for r in solves], cpu_time=cpu,
-                            best_start=best_index, start_returns=[r.value for r in solves])
+                            best_start=best_index, start_returns=[r.value for r in solves],
+                            feasible=best_feasible, constraint_violation=violation,
+                            phase_one_iterations=sum(r.phase_one_iterations for r in solves))
 
 
 def _solve_in_child(search: PolicySearch, starts: list[np.ndarray], p: np.ndarray,
