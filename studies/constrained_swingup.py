@@ -1,0 +1,336 @@
+"""Cart-pole swing-up on a finite track: PILCO with and without chance constraints.
+
+The swing-up study's task and learner settings (``studies/cartpole_swingup.py``: one
+random 4 s episode, four controlled ones, 50 RBFs, horizon 40, the issue 9 search with one
+random start, planning from the initial distribution with its std scaled by 1.5), on the
+dm-control cart-pole with its rail put back at ``|x| <= --track-limit`` (MuJoCo enforces it;
+each step in which the cart reaches it is a ``"track_limit"`` event of the episode). Two
+arms, each at every seed:
+
+``unconstrained``
+    the learner as in the swing-up study: it does not know about the rail;
+``constrained``
+    every policy search keeps the chance constraint ``|x_t| <= L`` with probability
+    ``>= 1 - --risk`` at every predicted step (``tk_casadi.constraints.StateBound``, the
+    plant's own limit: ``bounds_from_plant``).
+
+Each arm's final policy is then run from ``--eval-trials`` fresh initial states (a
+generator of their own, ``[seed, 7919]``, the swing-up study's catch-rate starts): an
+evaluation episode *violates* when the cart reaches the rail, and *succeeds* when the pole
+tip stays within 0.1 m of the target for the whole last second.
+
+Each (arm, seed) result is written atomically to ``<out>/<arm>_seed_<k>.json`` with its
+configuration (:mod:`tk_casadi.results`); a rerun reuses a valid file and redoes anything
+else, so an interrupted study resumes. ``--workers`` does not change results and is not
+part of the configuration.
+
+    python -m studies.constrained_swingup --seeds 10            # the measurement
+    python -m studies.constrained_swingup --quick               # CI size
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import models  # noqa: E402
+from studies.cartpole_swingup import (  # noqa: E402
+    HOLD_STEPS,
+    build_options,
+    learned,
+    wilson_interval,
+)
+from tk_casadi.constraints import bounds_from_plant  # noqa: E402
+from tk_casadi.learner import Learner, run_episode  # noqa: E402
+from tk_casadi.results import load_result, write_result  # noqa: E402
+
+ARMS = ("unconstrained", "constrained")
+EVAL_SEED = 7919
+
+
+def make_plant(cfg: dict):
+    """The cart-pole with its rail at ``cfg["track_limit"]``."""
+    return models.load("cartpole", track_limit=cfg["track_limit"])
+
+
+def learner_options(cfg: dict, arm: str, plant):
+    """The swing-up study's options, with the plant's track limit as a chance constraint
+    for the constrained arm."""
+    opts = build_options(cfg)
+    if arm == "constrained":
+        import dataclasses
+
+        bounds = bounds_from_plant(plant, risk=cfg["risk"], kappa=cfg["kappa"],
+                                   smoothing=cfg["smoothing"])
+        opts = dataclasses.replace(opts, constraints=bounds)
+    return opts
+
+
+def evaluate(cfg: dict, plant, learner: Learner, theta: np.ndarray, seed: int) -> dict:
+    """The final policy from ``cfg["eval_trials"]`` fresh initial states: per episode
+    whether the cart reached the rail, whether the task was learned, the reward and the
+    largest ``|x|``."""
+    act = learner.controller(theta)
+    rng = np.random.default_rng([seed, EVAL_SEED])
+    steps = cfg["episode_steps"] or plant.episode_steps
+    out = {"violated": [], "learned": [], "reward": [], "max_abs_x": [], "rail_steps": []}
+    for _ in range(cfg["eval_trials"]):
+        X, _, R = run_episode(plant, rng, steps, act)
+        rail = [e for e in plant.events if e.kind == "track_limit"]
+        out["violated"].append(bool(rail))
+        out["rail_steps"].append(len(rail))
+        out["learned"].append(learned(plant, X))
+        out["reward"].append(float(R.sum()))
+        out["max_abs_x"].append(float(np.abs(X[:, 0]).max()))
+    return out
+
+
+def run_arm(arm: str, seed: int, cfg: dict, workers: int = 1) -> dict:
+    """Learn with one arm at one seed and evaluate the final policy."""
+    plant = make_plant(cfg)
+    opts = learner_options(cfg, arm, plant)
+    if workers != opts.search.workers:
+        import dataclasses
+
+        opts = dataclasses.replace(opts, search=dataclasses.replace(opts.search,
+                                                                     workers=workers))
+
+    def show(rec) -> None:
+        dist = max(plant.distance(x) for x in rec.states[-HOLD_STEPS:])
+        print(f"  {arm} seed {seed} episode {rec.episode} ({rec.kind:6s}) reward "
+              f"{rec.reward:6.2f} predicted {rec.predicted_return:6.2f} tip {dist:6.3f} m "
+              f"rail steps {len(rec.events):2d} max|x| {np.abs(rec.states[:, 0]).max():5.2f} "
+              f"search {rec.search_seconds:5.1f} s (CPU {rec.search_cpu_seconds:5.1f} s) "
+              f"feasible {rec.search_feasible}", flush=True)
+
+    t0 = time.perf_counter()
+    learner = Learner(plant, opts, on_episode=show)
+    log = learner.run(np.random.default_rng(seed))
+    controlled = [r for r in log.records if r.kind == "policy"]
+    return {
+        "arm": arm, "seed": seed,
+        "rewards": log.rewards.tolist(),
+        "learned_per_episode": [learned(plant, r.states) for r in log.records],
+        "rail_steps_per_episode": [len(r.events) for r in log.records],
+        "max_abs_x_per_episode": [float(np.abs(r.states[:, 0]).max()) for r in log.records],
+        "search_seconds": [r.search_seconds for r in controlled],
+        "search_cpu_seconds": [r.search_cpu_seconds for r in controlled],
+        "search_iterations": [r.search_iterations for r in controlled],
+        "search_evaluations": [r.search_evaluations for r in controlled],
+        "search_status": [r.search_status for r in controlled],
+        "search_feasible": [r.search_feasible for r in controlled],
+        "search_constraint_violation": [r.search_constraint_violation for r in controlled],
+        "fit_seconds": [r.fit_seconds for r in controlled],
+        "theta": log.theta.tolist(),
+        "evaluation": evaluate(cfg, plant, learner, log.theta, seed),
+        "wall_seconds": time.perf_counter() - t0,
+    }
+
+
+def run_config(cfg: dict, arm: str, seed: int) -> dict:
+    """The configuration one result file is made by."""
+    return {"study": "constrained_swingup", "arm": arm, "seed": seed, **cfg}
+
+
+def check_result(cfg: dict):
+    """A validator for :func:`tk_casadi.results.load_result`: the record is complete."""
+    n_episodes = cfg["initial_episodes"] + cfg["episodes"]
+
+    def check(record: dict) -> None:
+        for key in ("rewards", "learned_per_episode", "rail_steps_per_episode"):
+            if len(record.get(key) or []) != n_episodes:
+                raise ValueError(f"{key} does not hold {n_episodes} episodes")
+        for key in ("search_seconds", "search_cpu_seconds", "search_feasible"):
+            if len(record.get(key) or []) != cfg["episodes"]:
+                raise ValueError(f"{key} does not hold {cfg['episodes']} searches")
+        ev = record.get("evaluation") or {}
+        for key in ("violated", "learned", "reward", "max_abs_x"):
+            if len(ev.get(key) or []) != cfg["eval_trials"]:
+                raise ValueError(f"evaluation {key} does not hold {cfg['eval_trials']} episodes")
+        if not record.get("theta"):
+            raise ValueError("incomplete record")
+
+    return check
+
+
+def _t_interval(values: np.ndarray) -> tuple[float, float, float]:
+    """Mean and 95 % Student-t interval over seeds (NaN half-width for one value)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=float)
+    if v.size < 2:
+        return float(v.mean()), float("nan"), float("nan")
+    half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
+    return float(v.mean()), float(v.mean() - half), float(v.mean() + half)
+
+
+def _newcombe(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
+    """Difference of two proportions ``k1/n1 - k2/n2`` with Newcombe's hybrid score interval
+    (from the two Wilson intervals)."""
+    p1, p2 = k1 / n1, k2 / n2
+    l1, u1 = wilson_interval(k1, n1)
+    l2, u2 = wilson_interval(k2, n2)
+    d = p1 - p2
+    return d, d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), \
+        d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
+
+
+def summarise(results: dict[str, list[dict]], cfg: dict) -> str:
+    """Per-seed table and the pooled rates, rewards and search times of both arms."""
+    n_trials = cfg["eval_trials"]
+    lines = ["| arm | seed | episode rewards | rail steps per episode | final policy: "
+             "violates | final policy: swings up | final policy: mean reward | "
+             "search CPU per episode |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for arm in ARMS:
+        for r in results.get(arm, []):
+            ev = r["evaluation"]
+            lines.append(
+                f"| {arm} | {r['seed']} | {', '.join(f'{x:.1f}' for x in r['rewards'])} | "
+                f"{', '.join(str(x) for x in r['rail_steps_per_episode'])} | "
+                f"{sum(ev['violated'])} of {n_trials} | {sum(ev['learned'])} of {n_trials} | "
+                f"{np.mean(ev['reward']):.1f} | "
+                f"{', '.join(f'{x:.1f}' for x in r['search_cpu_seconds'])} s |")
+    lines.append("")
+    pooled = {}
+    for arm in ARMS:
+        rs = results.get(arm, [])
+        if not rs:
+            continue
+        viol = sum(sum(r["evaluation"]["violated"]) for r in rs)
+        succ = sum(sum(r["evaluation"]["learned"]) for r in rs)
+        n = n_trials * len(rs)
+        pooled[arm] = (viol, succ, n)
+        vl, vh = wilson_interval(viol, n)
+        sl, sh = wilson_interval(succ, n)
+        rew = _t_interval([np.mean(r["evaluation"]["reward"]) for r in rs])
+        vseed = _t_interval([np.mean(r["evaluation"]["violated"]) for r in rs])
+        cpu = np.concatenate([r["search_cpu_seconds"] for r in rs])
+        wall = np.concatenate([r["search_seconds"] for r in rs])
+        infeasible = sum(not f for r in rs for f in r["search_feasible"])
+        lines += [
+            f"{arm}, {len(rs)} seeds x {n_trials} evaluation episodes:",
+            f"  violates the track limit in {viol} of {n} ({viol / n:.1%}, 95 % Wilson "
+            f"{vl:.1%}-{vh:.1%}; per-seed mean {vseed[0]:.1%}, t-interval over seeds "
+            f"{vseed[1]:.1%}-{vseed[2]:.1%})",
+            f"  swings up in {succ} of {n} ({succ / n:.1%}, 95 % Wilson {sl:.1%}-{sh:.1%})",
+            f"  mean reward per episode {rew[0]:.2f} (95 % t-interval over seeds "
+            f"{rew[1]:.2f}-{rew[2]:.2f})",
+            f"  policy search CPU per episode: mean {cpu.mean():.1f} s, median "
+            f"{np.median(cpu):.1f} s (wall median {np.median(wall):.1f} s) over {cpu.size} "
+            f"searches; {infeasible} searches ended infeasible",
+        ]
+    if len(pooled) == 2:
+        (vu, su, nu), (vc, sc, nc) = pooled["unconstrained"], pooled["constrained"]
+        d, lo, hi = _newcombe(sc, nc, su, nu)
+        dv, lov, hiv = _newcombe(vc, nc, vu, nu)
+        cu = np.concatenate([r["search_cpu_seconds"] for r in results["unconstrained"]])
+        cc = np.concatenate([r["search_cpu_seconds"] for r in results["constrained"]])
+        rng = np.random.default_rng(0)
+        boots = [rng.choice(cc, cc.size).mean() / rng.choice(cu, cu.size).mean()
+                 for _ in range(2000)]
+        lines += [
+            f"track violations, constrained minus unconstrained: {dv:+.1%} (Newcombe 95 % "
+            f"{lov:+.1%} to {hiv:+.1%})",
+            f"swing-up success, constrained minus unconstrained: {d:+.1%} (Newcombe 95 % "
+            f"{lo:+.1%} to {hi:+.1%}; pooled episodes, so the interval ignores the "
+            f"clustering by seed)",
+            f"search CPU, constrained / unconstrained: {cc.mean() / cu.mean():.2f} (ratio of "
+            f"means; bootstrap 95 % {np.quantile(boots, 0.025):.2f}-"
+            f"{np.quantile(boots, 0.975):.2f}); ratio of medians "
+            f"{np.median(cc) / np.median(cu):.2f}",
+        ]
+    return "\n".join(lines)
+
+
+def config_from_args(args: argparse.Namespace) -> dict:
+    """Everything that determines a result (stored in every result file)."""
+    return {"episodes": args.episodes, "initial_episodes": 1, "basis": args.basis,
+            "horizon": args.horizon, "episode_steps": args.episode_steps,
+            "horizon_schedule": [], "max_iter": args.max_iter, "max_time": args.max_time,
+            "restarts": 0, "random_starts": args.random_starts, "workers": 1,
+            "random_start_margin": 0.0, "min_improvement": 0.05, "stall_iterations": 25,
+            "stall_tolerance": 1e-2, "watchdog": False, "lbfgs_initialization": "scalar2",
+            "ipopt": {}, "planning_std_scale": args.planning_std_scale,
+            "track_limit": args.track_limit, "risk": args.risk, "kappa": args.kappa,
+            "smoothing": args.smoothing, "eval_trials": args.eval_trials}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The study's command line, with ``--quick``'s sizes applied."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--arms", default=",".join(ARMS),
+                    help="comma-separated subset of " + ", ".join(ARMS))
+    ap.add_argument("--track-limit", type=float, default=0.5, help="rail half-length L (m)")
+    ap.add_argument("--risk", type=float, default=0.05,
+                    help="allowed probability of leaving the track at one predicted step")
+    ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
+    ap.add_argument("--smoothing", type=float, default=0.25,
+                    help="width of the constraint's smooth maximum, in standard deviations")
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--basis", type=int, default=50)
+    ap.add_argument("--horizon", type=int, default=None)
+    ap.add_argument("--episode-steps", type=int, default=None)
+    ap.add_argument("--max-iter", type=int, default=150)
+    ap.add_argument("--max-time", type=float, default=120.0)
+    ap.add_argument("--random-starts", type=int, default=1)
+    ap.add_argument("--planning-std-scale", type=float, default=1.5)
+    ap.add_argument("--eval-trials", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=1,
+                    help="processes per search (results do not depend on it)")
+    ap.add_argument("--out", default="results/constrained_swingup")
+    ap.add_argument("--quick", action="store_true", help="CI size (no claim)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.seeds, args.episodes, args.basis, args.max_iter = 1, 1, 5, 5
+        args.horizon = args.episode_steps = 10
+        args.eval_trials = 3
+        args.out = args.out + "_quick"
+    arms = [a for a in args.arms.split(",") if a]
+    if not arms or any(a not in ARMS for a in arms):
+        ap.error(f"--arms must name some of {', '.join(ARMS)}, got {args.arms!r}")
+    args.arms = arms
+    if args.eval_trials < 1:
+        ap.error(f"--eval-trials must be >= 1, got {args.eval_trials}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tk_casadi.cli.common import limit_blas_threads
+
+    limit_blas_threads()
+    args = parse_args(argv)
+    cfg = config_from_args(args)
+    plant = make_plant(cfg)
+    for arm in args.arms:
+        learner_options(cfg, arm, plant)  # bad settings fail here, before any run
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, list[dict]] = {arm: [] for arm in args.arms}
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        for arm in args.arms:
+            path = out / f"{arm}_seed_{seed}.json"
+            rc = run_config(cfg, arm, seed)
+            old = load_result(path, rc, validate=check_result(cfg))
+            if old is not None:
+                print(f"{arm} seed {seed}: done earlier ({path})")
+                results[arm].append(old)
+                continue
+            res = run_arm(arm, seed, cfg, args.workers)
+            write_result(path, res, rc)
+            results[arm].append(res)
+    print()
+    print(summarise(results, cfg))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
