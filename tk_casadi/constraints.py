@@ -16,14 +16,20 @@ each side ``risk / 2``, Boole's inequality): the Gaussian quantile
 ``sqrt((1 - r) / r)`` (holds for any distribution with these mean and variance).
 
 These per-step values are the rows the NLP could pass to IPOPT. Each row's Jacobian costs
-a reverse sweep through the steps before it, about ``H / 2`` times a gradient of the return
-per row, so by default (``aggregate = "smooth-max"``) one bound enters the NLP as a single
-row, the smooth maximum of its rows (Kreisselmeier-Steinhauser)
+a reverse sweep through the steps before it (measured on the swing-up at H = 40: the
+Jacobian of 80 rows cost 8.7 times the return's gradient), so by default
+(``aggregate = "smooth-max"``) one bound enters the NLP as a single row: the smooth maximum
+(Kreisselmeier-Steinhauser) of its rows in units of the predicted standard deviation,
+``z_k = g_k / sqrt(S_t,ii)`` (``(m - upper) / sd + kappa`` on the upper side),
 
-    KS(g) = s log sum_k exp(g_k / s),   max_k g_k <= KS(g) <= max_k g_k + s log K,
+    KS(z) = s log sum_k exp(z_k / s),   max_k z_k <= KS(z) <= max_k z_k + s log K,
 
-which is never below the true maximum: ``KS <= 0`` implies every step's constraint, at a
-cost of at most ``s log K`` (``s = smoothing``, in the state's units) of the bound.
+which is never below the true maximum: ``KS <= 0`` implies every step's constraint. It is
+conservative by at most ``s log K`` standard deviations of margin (``s = smoothing``; with
+the default 0.25 and K = 80 rows at most 1.1, typically a few tenths, since only steps
+near the maximum count). Measured in standard deviations the rows of a state that rests
+far from its bound with a tiny variance (an aircraft on the ground) are very negative and
+drop out of the sum, where in the state's units they would all sit near the maximum.
 ``aggregate = "none"`` passes every row. See ``docs/constraints.md`` for what the Gaussian
 approximation can and cannot promise.
 
@@ -119,13 +125,16 @@ class StateBound:
         margin out of the track.
     aggregate : str
         ``"smooth-max"`` (default): the bound enters the NLP as one row, the
-        Kreisselmeier-Steinhauser smooth maximum of its per-step values, an upper bound of
-        their maximum (so conservative). ``"none"``: one row per side and step (exact, but
-        each row's Jacobian costs a reverse sweep).
+        Kreisselmeier-Steinhauser smooth maximum of its per-step values in standard
+        deviations, an upper bound of their maximum (so conservative). ``"none"``: one row
+        per side and step in the state's units (exact, but each row's Jacobian costs a
+        reverse sweep).
     smoothing : float
-        The smooth maximum's width ``s`` in the state's units (> 0): it exceeds the true
-        maximum by at most ``s log K`` for ``K`` rows, by less when few steps are near the
-        maximum.
+        The smooth maximum's width ``s`` in predicted standard deviations (> 0): it exceeds
+        the largest row by at most ``s log K`` for ``K`` rows, by less when few steps are
+        near the maximum. Smaller is less conservative but harder for IPOPT: on a test
+        problem 0.01 (in metres) left IPOPT's restoration phase stuck at infeasible points
+        where 0.05 did not.
     """
 
     index: int
@@ -134,7 +143,7 @@ class StateBound:
     risk: float = 0.05
     kappa: str = "gaussian"
     aggregate: str = "smooth-max"
-    smoothing: float = 0.01
+    smoothing: float = 0.25
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -233,8 +242,9 @@ def step_constraints(bounds: Sequence[StateBound], means, variances):
 
 
 def nlp_constraints(bounds: Sequence[StateBound], means, variances):
-    """The rows the NLP passes to IPOPT (``g <= 0``): per bound, its per-step values
-    (``aggregate = "none"``) or their smooth maximum (``"smooth-max"``, one row).
+    """The rows the NLP passes to IPOPT (``g <= 0``): per bound, its per-step values in the
+    state's units (``aggregate = "none"``) or their smooth maximum in standard deviations
+    (``"smooth-max"``, one row).
 
     Parameters and shapes as :func:`step_constraints`; returns a (G, 1) column.
     """
