@@ -108,8 +108,8 @@ class StateBound:
     index : int
         The state entry (0-based, on the raw state, not the trig-augmented one).
     lower, upper : float
-        The bounds in the state's units; ``-inf`` / ``inf`` for a one-sided bound (at least
-        one finite, ``lower < upper``).
+        The bounds in the state's units; ``-inf`` / ``inf`` (or None, as JSON stores them)
+        for a one-sided bound (at least one finite, ``lower < upper``).
     risk : float
         Allowed probability of leaving ``[lower, upper]`` at one step, in (0, 0.5]. A
         two-sided bound splits it evenly between its sides (Boole's inequality), so each
@@ -147,6 +147,11 @@ class StateBound:
 
     def __post_init__(self) -> None:
         f = Fields(self)
+        # JSON writes infinities as null (tk_casadi.results): read them back as open sides
+        if self.lower is None:
+            object.__setattr__(self, "lower", -math.inf)
+        if self.upper is None:
+            object.__setattr__(self, "upper", math.inf)
         f.integer("index", minimum=0)
         f.real("lower", "upper", finite=False)
         f.require(not (math.isnan(self.lower) or math.isnan(self.upper)),

@@ -94,6 +94,25 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _learn_constraints(args, plant) -> tuple:
+    """The chance constraints ``learn`` was asked for: ``--constrained`` (the plant's own
+    limits) and every ``--constraint``."""
+    from tk_casadi.cli.common import parse_constraint
+    from tk_casadi.constraints import bounds_from_plant
+    from tk_casadi.errors import OptionError
+
+    bounds: list = []
+    if args.constrained:
+        if not getattr(plant, "state_limits", ()):
+            raise OptionError(f"--constrained: {plant.name} states no limits with these "
+                              f"parameters (for the cart-pole set --param track_limit=L); "
+                              f"give --constraint instead")
+        bounds += bounds_from_plant(plant, risk=args.risk, kappa=args.kappa)
+    bounds += [parse_constraint(c, tuple(plant.state_names), args.risk, args.kappa)
+               for c in args.constraint or []]
+    return tuple(bounds)
+
+
 def _cmd_learn(args) -> int:
     import models
     from tk_casadi.cli.common import check_writable, parse_params
@@ -104,15 +123,25 @@ def _cmd_learn(args) -> int:
     overrides = parse_params(args.param, args.plant)
     check_writable(args.out, args.plot, args.video)
     plant = models.load(args.plant, **overrides)
+    constraints = _learn_constraints(args, plant)
     opts = LearnerOptions(episodes=args.episodes, n_basis=args.basis, horizon=args.horizon,
                           gp=GPFitOptions(), search=SearchOptions(max_iter=args.max_iter,
-                                                                  max_wall_time=args.max_time))
+                                                                  max_wall_time=args.max_time),
+                          constraints=constraints)
+    for b in constraints:
+        print(f"constraint: {plant.state_names[b.index]} in [{b.lower:g}, {b.upper:g}] with "
+              f"probability >= {1 - b.risk:g} at every predicted step ({b.kappa} margin "
+              f"{b.margin:.3g} sd per side)")
 
     def show(rec) -> None:
+        extra = ""
+        if constraints:
+            extra = (f"  events {len(rec.events)}"
+                     + ("" if rec.search_feasible else "  search INFEASIBLE"))
         print(f"episode {rec.episode:2d} ({rec.kind:12s}) reward {rec.reward:7.3f}  "
               f"predicted {rec.predicted_return:7.3f}  data {rec.n_real:4d}  "
               f"fit {rec.fit_seconds:5.1f} s  search {rec.search_seconds:5.1f} s  "
-              f"{rec.search_status}", flush=True)
+              f"{rec.search_status}{extra}", flush=True)
 
     log = Learner(plant, opts, on_episode=show).run(np.random.default_rng(args.seed))
     from tk_casadi.cli.export import write_learn_outputs
@@ -139,6 +168,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-iter", type=int, default=100, help="IPOPT iterations per episode")
     p.add_argument("--max-time", type=float, default=120.0, help="seconds per policy search")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--constraint", action="append", metavar="STATE:LOWER:UPPER[:RISK]",
+                   help="chance constraint on a state at every predicted step, e.g. "
+                        "x:-0.5:0.5 or x0:-0.5:0.5 (repeatable; an empty bound is open)")
+    p.add_argument("--constrained", action="store_true",
+                   help="keep the plant's own state limits as chance constraints (the "
+                        "cart-pole's rail with --param track_limit=L, an aircraft's ground)")
+    p.add_argument("--risk", type=float, default=0.05,
+                   help="allowed probability of breaking a constraint at one step")
+    p.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"),
+                   help="margin of the chance constraints (see docs/constraints.md)")
     p.add_argument("--out", default=None,
                    help="write the episode log, model and policy as JSON (export reads it)")
     p.add_argument("--plot", default=None,

@@ -32,8 +32,8 @@ import numpy as np
 
 from tk_casadi.errors import FileError, OptionError, TkCasadiError
 
-__all__ = ["REPORTED_ERRORS", "OutputPathError", "check_writable", "parse_params",
-           "save_output"]
+__all__ = ["REPORTED_ERRORS", "OutputPathError", "check_writable", "parse_constraint",
+           "parse_params", "save_output"]
 
 #: errors reported as ``tk-casadi: error: ...`` (exit status 1) instead of a traceback
 REPORTED_ERRORS: tuple[type[BaseException], ...] = (
@@ -131,6 +131,53 @@ def parse_params(items: Iterable[str] | None, plant: str) -> dict:
                               f"{', '.join(sorted(fields))}")
         overrides[key] = _convert(key, fields[key], val)
     return overrides
+
+
+def parse_constraint(text: str, state_names: tuple[str, ...], risk: float = 0.05,
+                     kappa: str = "gaussian"):
+    """``--constraint`` text to a :class:`~tk_casadi.constraints.StateBound`.
+
+    The form is ``STATE:LOWER:UPPER[:RISK]``: ``STATE`` a state name (``x``, ``z``) or
+    ``x<k>`` for entry ``k``; an empty ``LOWER`` or ``UPPER`` leaves that side open
+    (``z:-0.02:``); ``RISK`` overrides ``risk`` for this bound.
+
+    Raises
+    ------
+    OptionError
+        Naming the flag and what is wrong (an unknown state, a number that is not one, a
+        bound the :class:`~tk_casadi.constraints.StateBound` checks refuse).
+    """
+    from tk_casadi.constraints import StateBound
+
+    parts = text.split(":")
+    if len(parts) not in (3, 4):
+        raise OptionError(f"--constraint needs STATE:LOWER:UPPER[:RISK], got {text!r}")
+    name = parts[0].strip()
+    if name in state_names:
+        index = state_names.index(name)
+    elif name[:1] == "x" and name[1:].isdigit() and int(name[1:]) < len(state_names):
+        index = int(name[1:])
+    else:
+        raise OptionError(f"--constraint {text!r}: unknown state {name!r}; the plant's states "
+                          f"are {', '.join(state_names)} (or x0 .. x{len(state_names) - 1})")
+
+    def number(field: str, value: str, empty: float) -> float:
+        if value.strip() == "":
+            return empty
+        try:
+            return float(value)
+        except ValueError:
+            raise OptionError(f"--constraint {text!r}: {field} must be a number, got "
+                              f"{value!r}") from None
+
+    lower = number("LOWER", parts[1], -np.inf)
+    upper = number("UPPER", parts[2], np.inf)
+    if len(parts) == 4:
+        risk = number("RISK", parts[3], risk)
+    try:
+        return StateBound(index, lower, upper, risk=risk, kappa=kappa)
+    except OptionError as exc:
+        raise OptionError(f"--constraint {text!r}: {exc}") from None
 
 
 def check_writable(*paths: str | os.PathLike | None) -> None:

@@ -29,6 +29,13 @@ def write_learn_outputs(args, plant, options, overrides: dict, log) -> None:
         payload = {"plant": args.plant, "overrides": overrides, "seed": args.seed,
                    "options": options.identity(), "episodes": log.summary(),
                    "theta": log.theta.tolist()}
+        if options.constraints or any(r.events for r in log.records):
+            payload["constraints"] = [
+                {"events": [{"step": e.step, "kind": e.kind, "detail": e.detail}
+                            for e in r.events],
+                 "search_feasible": r.search_feasible,
+                 "search_constraint_violation": r.search_constraint_violation}
+                for r in log.records]
         if log.model is not None:
             payload.update(run_record(log, plant))
         path = save_output(lambda p: write_json_atomic(p, payload), args.out, "result file")

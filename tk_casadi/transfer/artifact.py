@@ -183,7 +183,11 @@ def _dataclass_from_dict(cls, d: dict):
             value = _dataclass_from_dict(nested, value)
         elif isinstance(value, list) and any(
                 k is tuple or typing.get_origin(k) is tuple for k in options):
-            value = tuple(value)
+            # tuple[SomeDataclass, ...] (e.g. LearnerOptions.constraints): rebuild each
+            items = [a for k in options if typing.get_origin(k) is tuple
+                     for a in typing.get_args(k) if dataclasses.is_dataclass(a)]
+            value = tuple(_dataclass_from_dict(items[0], v) if items and isinstance(v, dict)
+                          else v for v in value)
         kwargs[name] = value
     return cls(**kwargs)
 

@@ -1,0 +1,392 @@
+"""Tests of :mod:`tk_casadi.constraints` and of the constrained policy search.
+
+References, each independent of the library's graphs:
+
+* the margins against ``scipy.stats.norm.ppf`` and Cantelli's closed form (and Cantelli's
+  bound is attained by a two-point distribution, so it cannot be tightened);
+* the per-step values and the smooth maximum against NumPy loops written from the
+  formulas in the module docstring;
+* the rows through the real GP rollout against the NumPy reference rollout
+  (``tests.reference.numpy_rollout``) and their Jacobians against central differences;
+* a two-parameter problem whose constrained optimum is the Euclidean projection onto a
+  half-plane (closed form), solved by :class:`PolicySearch` from a feasible and from an
+  infeasible start, and its smooth-max version against SciPy's SLSQP;
+* a problem that is infeasible everywhere: the search says so.
+
+Tolerances: the rollout's values carry rounding noise of ~1e-9 absolute (two evaluations of
+the same closed forms in another order; ``test_rollout``), so central differences use
+``eps = 1e-4`` and agree to ~1e-5 absolute (measured 1.4e-5 at 1e-4, 1.3e-4 at 1e-5 and
+1.7e-3 at 1e-6 on this problem: below 1e-4 the noise dominates); we allow 1e-4 absolute
+plus 1e-4 relative. IPOPT on the closed-form problem converges to ``tol = 1e-10``; the
+optimum is compared at 1e-6.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy import optimize, stats
+
+from tests.reference.numpy_rollout import np_step
+from tests.tk_casadi.rollout_cases import (
+    M0,
+    S0,
+    cartpole_data,
+    cartpole_spec,
+    rbf_policy,
+    rbf_theta,
+)
+from tk_casadi.constraints import (
+    ConstrainedSweep,
+    StateBound,
+    bounds_from_plant,
+    kappa,
+    nlp_constraints,
+    step_constraints,
+)
+from tk_casadi.errors import OptionError, SearchWarning
+from tk_casadi.plant import StateLimit
+from tk_casadi.policy import LinearPolicy
+from tk_casadi.rollout import RolloutSpec
+from tk_casadi.search import PolicySearch, SearchOptions
+
+
+# ------------------------------------------------------------------------ margins
+@pytest.mark.parametrize("risk", [0.001, 0.025, 0.05, 0.2, 0.5])
+def test_margins_are_the_gaussian_quantile_and_cantellis_bound(risk):
+    assert kappa(risk) == pytest.approx(stats.norm.ppf(1 - risk), rel=1e-12, abs=1e-12)
+    assert kappa(risk, "cantelli") == pytest.approx(math.sqrt((1 - risk) / risk), rel=1e-15)
+    assert kappa(risk, "cantelli") >= kappa(risk)  # distribution-free costs margin
+
+
+def test_cantellis_margin_is_attained_by_a_two_point_distribution():
+    """X = mu + sigma k with probability 1/(1+k^2), else mu - sigma/k: mean mu, variance
+    sigma^2, and P(X - mu >= k sigma) = 1/(1+k^2) = risk exactly, so no smaller margin is
+    distribution-free."""
+    risk = 0.05
+    k = kappa(risk, "cantelli")
+    p = 1 / (1 + k * k)
+    values, probs = np.array([k, -1 / k]), np.array([p, 1 - p])
+    assert probs @ values == pytest.approx(0, abs=1e-15)
+    assert probs @ values**2 == pytest.approx(1, rel=1e-14)
+    assert probs[values >= k - 1e-12].sum() == pytest.approx(risk, rel=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"index": 0}, "finite lower or upper"),
+    ({"index": 0, "lower": 1.0, "upper": 1.0}, "lower must be below upper"),
+    ({"index": 0, "upper": 1.0, "risk": 0.0}, "risk"),
+    ({"index": 0, "upper": 1.0, "risk": 0.6}, "risk"),
+    ({"index": 0, "upper": 1.0, "kappa": "chebyshev"}, "kappa"),
+    ({"index": 0, "upper": 1.0, "aggregate": "max"}, "aggregate"),
+    ({"index": 0, "upper": 1.0, "smoothing": 0.0}, "smoothing"),
+    ({"index": -1, "upper": 1.0}, "index"),
+    ({"index": 0, "upper": float("nan")}, "upper must be a number"),
+])
+def test_bad_bounds_fail_with_the_field_named(kwargs, message):
+    with pytest.raises(OptionError, match=message):
+        StateBound(**kwargs)
+
+
+def test_two_sided_bounds_split_the_risk_and_json_nulls_are_open_sides():
+    two = StateBound(0, -1.0, 1.0, risk=0.05)
+    assert two.sides == ((1.0, 1.0), (-1.0, -1.0))
+    assert two.margin == pytest.approx(stats.norm.ppf(1 - 0.025), rel=1e-12)
+    one = StateBound(0, None, 1.0, risk=0.05)
+    assert one.lower == -math.inf and one.sides == ((1.0, 1.0),)
+    assert one.margin == pytest.approx(stats.norm.ppf(0.95), rel=1e-12)
+
+
+def test_bounds_from_plant_turn_its_limits_into_chance_constraints():
+    class Railed:
+        name = "railed"
+        state_limits = (StateLimit(0, -0.5, 0.5, "track_limit"),)
+
+    (b,) = bounds_from_plant(Railed(), risk=0.01, kappa="cantelli")
+    assert (b.index, b.lower, b.upper, b.risk, b.kappa) == (0, -0.5, 0.5, 0.01, "cantelli")
+
+    class Free:
+        name = "free"
+
+    with pytest.raises(OptionError, match="states no state limits"):
+        bounds_from_plant(Free())
+
+
+# -------------------------------------------------------------- values, NumPy reference
+def np_rows(b: StateBound, means: np.ndarray, variances: np.ndarray) -> list[np.ndarray]:
+    """Per side (upper first), the values at every step, from the formulas."""
+    k = b.margin
+    out = []
+    for t_side in ("upper", "lower"):
+        bound = b.upper if t_side == "upper" else b.lower
+        if not np.isfinite(bound):
+            continue
+        row = []
+        for t in range(means.shape[1]):
+            m, sd = means[b.index, t], math.sqrt(variances[b.index, t])
+            row.append(m + k * sd - bound if t_side == "upper" else bound - m + k * sd)
+        out.append(np.array(row))
+    return out
+
+
+def np_smooth_max(b: StateBound, means, variances) -> float:
+    sd = np.sqrt(variances[b.index])
+    z = np.concatenate([r / sd for r in np_rows(b, means, variances)])
+    s = b.smoothing
+    return float(s * (z.max() / s + np.log(np.exp((z - z.max()) / s).sum())))
+
+
+BOUNDS = [StateBound(0, -0.4, 0.6, risk=0.05), StateBound(2, upper=1.0, risk=0.1,
+                                                          kappa="cantelli"),
+          StateBound(1, lower=-2.0, risk=0.02, aggregate="none")]
+
+
+def random_moments(seed: int, D: int = 4, H: int = 7):
+    rng = np.random.default_rng(seed)
+    return rng.normal(0, 0.5, (D, H)), rng.uniform(0.001, 0.3, (D, H))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_step_and_nlp_rows_equal_the_numpy_formulas(seed):
+    means, variances = random_moments(seed)
+    got = step_constraints(BOUNDS, means, variances)
+    want = np.concatenate([r for b in BOUNDS for r in np_rows(b, means, variances)])
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
+    nlp = nlp_constraints(BOUNDS, means, variances)
+    want_nlp = [np_smooth_max(BOUNDS[0], means, variances),
+                np_smooth_max(BOUNDS[1], means, variances),
+                *np_rows(BOUNDS[2], means, variances)[0]]
+    np.testing.assert_allclose(nlp, want_nlp, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_the_smooth_maximum_bounds_the_true_one(seed):
+    """max z <= KS(z) <= max z + s log K (in standard deviations), so KS <= 0 keeps every
+    step; a wrong sign or scale of the smoothing breaks one side."""
+    means, variances = random_moments(seed, H=30)
+    b = StateBound(1, -0.5, 0.5, smoothing=0.25)
+    ks = float(nlp_constraints([b], means, variances)[0])
+    z = step_constraints([b], means, variances) / np.tile(np.sqrt(variances[1]), 2)
+    assert z.max() <= ks <= z.max() + b.smoothing * math.log(z.size) + 1e-12
+
+
+def test_symbolic_rows_are_the_numeric_ones():
+    means, variances = random_moments(3)
+    M, V = ca.MX.sym("M", *means.shape), ca.MX.sym("V", *variances.shape)
+    fn = ca.Function("c", [M, V], [step_constraints(BOUNDS, M, V),
+                                   nlp_constraints(BOUNDS, M, V)])
+    a, b = fn(means, variances)
+    np.testing.assert_array_equal(np.array(a).ravel(), step_constraints(BOUNDS, means, variances))
+    np.testing.assert_array_equal(np.array(b).ravel(), nlp_constraints(BOUNDS, means, variances))
+
+
+def test_a_bound_outside_the_state_is_refused():
+    means, variances = random_moments(0, D=2)
+    with pytest.raises(OptionError, match="out of range"):
+        step_constraints([StateBound(3, upper=1.0)], means, variances)
+
+
+# ------------------------------------------------------------- through the GP rollout
+@pytest.fixture(scope="module")
+def gp_problem():
+    policy = rbf_policy(4)
+    return cartpole_data(), policy, cartpole_spec(6), rbf_theta(policy, 1, target_scale=0.1)
+
+
+def np_trajectory(data, policy, spec, theta, m0, s0):
+    """Means and variances (D, H) from the NumPy reference rollout."""
+    m, s = np.asarray(m0, float), np.asarray(s0, float)
+    means, variances = [], []
+    for _ in range(spec.horizon):
+        m, s = np_step(data, policy, spec, theta, m, s)
+        means.append(m)
+        variances.append(np.diag(s))
+    return np.array(means).T, np.array(variances).T
+
+
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_rows_through_the_rollout_match_numpy_and_finite_differences(gp_problem, use_kernel):
+    data, policy, spec, theta = gp_problem
+    bounds = [StateBound(0, -0.6, 0.6), StateBound(0, -0.6, 0.6, aggregate="none")]
+    search = PolicySearch(data, policy, spec, SearchOptions(use_kernel=use_kernel),
+                          constraints=bounds)
+    means, variances = np_trajectory(data, policy, spec, theta, M0, S0)
+    # values: rollout rounding (~1e-10 relative in the GP covariance, test_rollout)
+    np.testing.assert_allclose(search.constraint_values(theta, M0, S0),
+                               step_constraints(bounds, means, variances),
+                               rtol=1e-8, atol=1e-9)
+    p = search._p(M0, S0)
+    th, pp = ca.MX.sym("th", theta.size), ca.MX.sym("pp", p.size)
+    rows = search._constraint_eval(th, pp)[1]
+    jac = np.array(ca.Function("rows_jac", [th, pp], [ca.jacobian(rows, th)])(theta, p))
+    np.testing.assert_allclose(
+        np.array(search._constraint_eval(theta, p)[1]).ravel(),
+        nlp_constraints(bounds, means, variances), rtol=1e-8, atol=1e-9)
+    eps = 1e-4
+    fd = np.empty_like(jac)
+    for i in range(theta.size):
+        e = np.zeros(theta.size)
+        e[i] = eps
+        fd[:, i] = (np.array(search._constraint_eval(theta + e, p)[1]).ravel()
+                    - np.array(search._constraint_eval(theta - e, p)[1]).ravel()) / (2 * eps)
+    np.testing.assert_allclose(jac, fd, rtol=1e-4, atol=1e-4)
+    assert np.abs(jac).max() > 0.1  # the rows do depend on the policy
+
+
+def test_constrained_sweep_gives_casadis_derivatives_and_caches_them(gp_problem):
+    """Values and the Jacobian of [f; g] equal CasADi's AD of the same graph; the Jacobian
+    request at the last value's point costs no evaluation; after a point whose Jacobian
+    was never asked for, the next value is computed alone."""
+    data, policy, spec, theta = gp_problem
+    search = PolicySearch(data, policy, spec, constraints=[StateBound(0, -0.6, 0.6)])
+    sweep = search._constrained_sweep
+    assert isinstance(sweep, ConstrainedSweep)
+    p = search._p(M0, S0)
+    th, pp = ca.MX.sym("th", theta.size), ca.MX.sym("pp", p.size)
+    J, G, _ = search._constraint_eval(th, pp)
+    fg = ca.vertcat(-J, G)
+    ad = ca.Function("ad", [th, pp], [fg, ca.jacobian(fg, th), ca.jacobian(fg, pp)])
+    v_ad, jx_ad, jp_ad = (np.array(v, dtype=float) for v in ad(theta, p))
+    n0 = (sweep.n_value, sweep.n_value_jacobian)
+    f, g = sweep.evaluate(theta, p)
+    # the sweep's Function runs the compiled routine's derivative branch, whose sums differ
+    # in rounding (~1e-9 absolute in the state's units); the row is in standard deviations
+    # divided by the smoothing (0.25), which scales that to ~1e-8 (measured 5.5e-9)
+    np.testing.assert_allclose(np.concatenate([[f], g]), v_ad.ravel(), rtol=1e-7, atol=1e-8)
+    fx, fp, gx, gp = sweep.jacobian_blocks(theta, p)
+    assert (sweep.n_value, sweep.n_value_jacobian) == (n0[0], n0[1] + 1)  # one sweep
+    np.testing.assert_allclose(np.vstack([fx, gx]), jx_ad, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(np.vstack([fp, gp]), jp_ad, rtol=1e-6, atol=1e-8)
+    other = theta + 0.01
+    sweep.evaluate(other, p)  # the last point's Jacobian was used: value with Jacobian
+    assert sweep.n_value_jacobian == n0[1] + 2
+    sweep.evaluate(other + 0.01, p)  # that one's was not (a rejected trial): value alone
+    assert (sweep.n_value, sweep.n_value_jacobian) == (n0[0] + 1, n0[1] + 2)
+
+
+# ------------------------------------------------------------- a closed-form NLP
+H_TOY = 8
+RISK_TOY = 0.05
+
+
+def toy_search(bounds, **options) -> PolicySearch:
+    """theta = (a, b); x_t ~ N(a t / H, b^2 t / H + floor) for t = 1..H; J = -(a-2)^2 -
+    (b-3)^2. The unconstrained optimum (2, 3) leaves x <= 1 at every step with a margin."""
+    policy = LinearPolicy.for_bounds(1, [-1.0], [1.0])
+    assert policy.n_params == 2
+    spec = RolloutSpec(state_dim=1, angle_indices=(), horizon=H_TOY, reward_W=np.eye(1),
+                       reward_target=np.zeros(1))
+    th = ca.MX.sym("theta", 2)
+    m0, s0 = ca.MX.sym("m0", 1), ca.MX.sym("s0", 1, 1)
+    frac = ca.DM(np.arange(1, H_TOY + 1) / H_TOY).T
+    means = th[0] * frac + 0 * m0
+    variances = th[1] ** 2 * frac + options.pop("variance_floor", 0.0) + 0 * s0
+    J = -(th[0] - 2) ** 2 - (th[1] - 3) ** 2
+    fn = ca.Function("toy", [th, m0, s0], [J, means, variances])
+    opts = SearchOptions(max_iter=options.pop("max_iter", 200), tol=1e-10, **options)
+    return PolicySearch(None, policy, spec, opts, constraints=bounds, return_function=fn)
+
+
+def projection_optimum(u: float, k: float) -> np.ndarray:
+    """max -(a-2)^2 - (b-3)^2 s.t. a + k b <= u (b > 0): the projection of (2, 3) onto the
+    half-plane, which the step-H constraint a + k |b| <= u is at the solution (every
+    earlier step's value is smaller for a, b > 0)."""
+    c = np.array([2.0, 3.0])
+    n = np.array([1.0, k])
+    return c - (c @ n - u) / (n @ n) * n
+
+
+@pytest.mark.parametrize("start", [(0.0, 0.2), (0.0, 1.0)], ids=["feasible", "infeasible"])
+def test_closed_form_constrained_optimum(start):
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound])
+    theta0 = np.array(start)
+    start_feasible = bool(search.constraint_values(theta0, np.zeros(1), np.eye(1)).max() <= 0)
+    assert start_feasible == (start == (0.0, 0.2))
+    res = search.solve(theta0, np.zeros(1), np.eye(1))
+    want = projection_optimum(1.0, kappa(RISK_TOY))
+    assert want[1] > 0
+    np.testing.assert_allclose(res.theta, want, atol=1e-6)
+    assert res.expected_return == pytest.approx(-((want - [2, 3]) ** 2).sum(), abs=1e-6)
+    assert res.feasible and res.success
+    assert res.constraint_violation == pytest.approx(0.0, abs=1e-6)  # active at the optimum
+    assert (res.phase_one_iterations > 0) == (not start_feasible)
+
+
+def test_the_smooth_maximum_version_matches_a_one_dimensional_reference():
+    """The smooth-max row is active at the optimum and increasing in ``a``, so the
+    reference solves KS(a, b) = 0 for ``a(b)`` (Brent) and minimises the objective over
+    ``b`` alone (bounded Brent), in NumPy."""
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, smoothing=0.25)
+    search = toy_search([bound], variance_floor=1e-4)
+    res = search.solve(np.array([0.0, 0.2]), np.zeros(1), np.eye(1))
+    frac = np.arange(1, H_TOY + 1) / H_TOY
+
+    def ks(a, b):
+        means = (a * frac)[None, :]
+        variances = (b**2 * frac + 1e-4)[None, :]
+        return np_smooth_max(bound, means, variances)
+
+    def a_of(b):
+        return optimize.brentq(lambda a: ks(a, b), -20.0, 20.0, xtol=1e-15, rtol=1e-15)
+
+    ref = optimize.minimize_scalar(lambda b: (a_of(b) - 2) ** 2 + (b - 3) ** 2,
+                                   bounds=(0.01, 3.0), method="bounded",
+                                   options={"xatol": 1e-12})
+    assert ref.success
+    np.testing.assert_allclose(res.theta, [a_of(ref.x), ref.x], atol=1e-5)
+    # conservative: every step keeps its bound, and the optimum is below the exact one
+    assert res.constraint_violation <= 0
+    exact = projection_optimum(1.0, kappa(RISK_TOY))
+    assert res.expected_return <= -((exact - [2, 3]) ** 2).sum() + 1e-9
+
+
+def test_an_infeasible_problem_is_reported_and_the_least_violating_point_returned():
+    """|x| <= 0.5 with x's variance >= 1: no theta is feasible (margin 1.96 sd > 0.5)."""
+    bound = StateBound(0, -0.5, 0.5, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound], variance_floor=1.0, max_iter=50)
+    with pytest.warns(SearchWarning, match="no policy that keeps the chance constraints"):
+        res = search.solve(np.array([1.0, 1.0]), np.zeros(1), np.eye(1))
+    assert not res.feasible and not res.success
+    k = kappa(RISK_TOY / 2)
+    assert res.constraint_violation > k - 0.5 - 1e-6   # the least possible violation
+    # and it is the least violating point seen: close to theta = (0, 0)
+    assert res.constraint_violation < k * math.sqrt(1.0 + 1.0) - 0.5
+
+
+def test_an_infeasible_last_iterate_is_never_returned():
+    """From a feasible start near the bound, IPOPT's one iteration lands outside it; the
+    search returns the best feasible point it saw (the start)."""
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound], max_iter=1)
+    theta0 = np.array([0.5, 0.3])  # a + 1.645 b = 0.993: inside, by 6.5 mm
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SearchWarning)
+        res = search.solve(theta0, np.zeros(1), np.eye(1))
+    rec = search._recorder
+    assert rec.least_violating_x is not None  # an infeasible iterate was seen ...
+    assert res.feasible and res.constraint_violation <= 1e-4  # ... and not returned
+    assert search.constraint_values(res.theta, np.zeros(1), np.eye(1)).max() <= 1e-4
+    np.testing.assert_array_equal(res.theta, theta0)
+
+
+def test_constraints_must_be_state_bounds_inside_the_state(gp_problem):
+    data, policy, spec, _ = gp_problem
+    with pytest.raises(OptionError, match="StateBound"):
+        PolicySearch(data, policy, spec, constraints=[(0, -1, 1)])
+    with pytest.raises(OptionError, match="out of range"):
+        PolicySearch(data, policy, spec, constraints=[StateBound(7, upper=1.0)])
+
+
+def test_without_constraints_the_result_says_feasible(gp_problem):
+    data, policy, spec, theta = gp_problem
+    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SearchWarning)
+        res = search.solve(theta, M0, S0)
+    assert res.feasible and math.isnan(res.constraint_violation)
+    assert res.phase_one_iterations == 0 and search.constraint_values(theta, M0, S0).size == 0
