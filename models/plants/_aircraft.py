@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from models.base import rk4_step
 from tk_casadi.errors import PhysicsError
 from tk_casadi.plant import SaturatingReward, StateLimit
 from tk_casadi.validation import Fields
@@ -316,16 +317,42 @@ class AircraftMixin:
     #: flipped, and integrating on through the singularity drives the roll and yaw rates
     #: to 1e13 within a step (a learned helicopter policy, tumbling on the ground).
     min_cos_pitch: float = 0.1
-    #: The ground as a state limit, ``z >= min_altitude`` [m] (``state_limits``; a
-    #: ``"ground"`` event each step that ends below it). The craft rests at ``z = 0`` on its
-    #: contact spring, compressed 0.44 mm by its weight (``gravity / contact_frequency**2``);
-    #: the spring's free oscillation reaches ``v / contact_frequency`` below the ground after
-    #: a touchdown at ``v`` m/s, 2 cm at 3 m/s. So the limit excludes hard landings and
-    #: crashes, not resting or a gentle touchdown.
-    min_altitude: float = -0.02
+    #: The ground as a state limit, ``z >= min_altitude`` [m] (``state_limits``), checked
+    #: at every RK4 sub-step: a ``"ground"`` event for each control step in which the gear
+    #: went deeper. The craft rests at ``z = 0`` on its contact spring, compressed 0.44 mm
+    #: by its weight (``gravity / contact_frequency**2``). The damped spring stops a
+    #: touchdown within about 0.03 s, so the state at the end of a 0.1 s control step is
+    #: back near z = 0; at the 0.01 s sub-steps a fall with the rotor off from 0.5 m
+    #: (3.1 m/s) reached -8 and -9.5 mm (quadcopter, helicopter), from 1 m (4.4 m/s) -14 and
+    #: -11 mm. So the limit marks a crash, not resting or a firm landing.
+    min_altitude: float = -0.01
+
+    @property
+    def substep_function(self) -> ca.Function:
+        """``(x, u) -> (x_next, z at each RK4 sub-step)``: the same integration as
+        :attr:`step_function` (the same expression for ``x_next``), with the altitudes in
+        between (built once)."""
+        fn = self.__dict__.get("_substep_fn")
+        if fn is None:
+            x = ca.SX.sym("x", self.state_dim)
+            u = ca.SX.sym("u", self.action_dim)
+            f, h, xk, zs = self.dynamics_function, self.dt / self.substeps, x, []
+            for _ in range(self.substeps):
+                xk = rk4_step(f, xk, u, h, 1)
+                zs.append(xk[STATE_NAMES.index("z")])
+            fn = ca.Function(f"{self.name}_substeps", [x, u], [xk, ca.vertcat(*zs)],
+                             ["x", "u"], ["x_next", "z"])
+            self.__dict__["_substep_fn"] = fn
+        return fn
 
     def _advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x_next = super()._advance(x, u)
+        x_next, zs = self.substep_function(x, u)
+        x_next = np.asarray(x_next).reshape(-1)
+        zs = np.asarray(zs).reshape(-1)
+        k = int(np.argmin(zs))
+        if zs[k] < self.min_altitude:
+            self._limit_reached(0, f"z = {zs[k]:.4g} m below the ground limit "
+                                   f"{self.min_altitude:g} m (sub-step {k + 1} of {zs.size})")
         pitch = x_next[STATE_NAMES.index("theta")]
         if np.isfinite(pitch) and np.cos(pitch) < self.min_cos_pitch:
             raise PhysicsError(

@@ -317,3 +317,42 @@ def test_parameters_reach_the_dynamics():
     trim = hover_trim(quad, [0.0, 0.0, 5.0])
     assert _xdot(heavy, trim.x, trim.u)[8] == pytest.approx(
         quad.params.gravity * (1 / 1.5 - 1), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", AIRCRAFT)
+def test_the_ground_is_a_state_limit_reached_by_a_crash_not_by_resting(name):
+    """Resting on the gear (z = 0, the contact spring compressed 0.44 mm) is inside
+    ``z >= -0.01 m``; falling from 2 m with the rotor off (6.3 m/s at touchdown) compresses
+    the spring by 1.6-2.4 cm within a step, whose end state is back near z = 0: one
+    "ground" event, found at the RK4 sub-steps; a fall from 0.25 m (2.2 m/s) is none."""
+    plant = models.load(name)
+    (limit,) = plant.state_limits
+    assert (limit.index, limit.lower, limit.upper, limit.name) == (2, -0.01, np.inf, "ground")
+    rng = np.random.default_rng(0)
+    plant.reset(rng, x0=_hover_state(0.0))
+    for _ in range(10):
+        plant.step(np.zeros(4))
+    assert plant.events == []
+    plant.reset(rng, x0=_hover_state(2.0))
+    zs = [plant.step(np.zeros(4))[2] for _ in range(12)]
+    assert min(zs) > -0.01  # the control-step states never show the impact
+    assert [e.kind for e in plant.events] == ["ground"]
+    assert "below the ground limit" in plant.events[0].detail
+    plant.reset(rng, x0=_hover_state(0.25))  # 2.2 m/s: a firm landing, no event
+    for _ in range(8):
+        plant.step(np.zeros(4))
+    assert plant.events == []
+
+
+@pytest.mark.parametrize("name", AIRCRAFT)
+def test_the_sub_step_integration_is_the_step_function_bit_for_bit(name):
+    plant = models.load(name)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x = _hover_state(rng.uniform(-0.01, 2.0)) + 0.05 * rng.standard_normal(12)
+        u = rng.uniform(plant.action_low, plant.action_high)
+        x_next, zs = plant.substep_function(x, u)
+        np.testing.assert_array_equal(np.asarray(x_next).ravel(),
+                                      np.asarray(plant.step_function(x, u)).ravel())
+        assert np.asarray(zs).size == plant.substeps
+        assert np.asarray(zs).ravel()[-1] == np.asarray(x_next).ravel()[2]

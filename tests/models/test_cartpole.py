@@ -7,6 +7,7 @@ import pytest
 
 import models
 from models.plants.cartpole import CartPoleMujoco, CartPoleParams, cartpole_energy
+from tk_casadi.plant import StateLimit
 
 RNG_SEED = 20160501
 
@@ -205,3 +206,73 @@ def test_non_finite_state_also_stops_the_plant():
             plant.step([1.0])
     with pytest.raises(PhysicsError, match="refusing to step"):
         plant.step([0.0])
+
+
+# ------------------------------------------------------------------ the rail (track_limit)
+def test_track_limit_puts_the_rail_into_the_mujoco_model():
+    plant = models.load("cartpole", track_limit=0.5)
+    model = plant.physics.named.model
+    assert model.jnt_limited["slider"]
+    np.testing.assert_allclose(model.jnt_range["slider"], [-0.5, 0.5])
+    np.testing.assert_allclose(model.jnt_solref["slider"], [0.08, 1.0])  # the suite's
+    assert plant.state_limits == (StateLimit(0, -0.5, 0.5, "track_limit"),)
+    assert models.load("cartpole").state_limits == ()
+
+
+def test_hitting_the_rail_is_an_event_and_the_rail_stops_the_cart():
+    """Full force to the right: the free cart passes x = 0.5 within 0.3 s and keeps going;
+    on the rail it is stopped near 0.5 (the soft limit lets it overshoot by a few cm), and
+    every step in which it is beyond the end is one event."""
+    free, railed = models.load("cartpole"), models.load("cartpole", track_limit=0.5)
+    rng = np.random.default_rng(0)
+    xs_free, xs = [], []
+    free.reset(rng, x0=np.zeros(4))
+    railed.reset(rng, x0=np.zeros(4))
+    for _ in range(15):
+        xs_free.append(free.step(np.array([1.0]))[0])
+        xs.append(railed.step(np.array([1.0]))[0])
+    assert max(xs_free) > 1.0
+    assert 0.5 < max(xs) < 0.6 and xs[-1] < 0.52
+    steps = [e.step for e in railed.events]
+    assert steps and all(e.kind == "track_limit" for e in railed.events)
+    assert steps == sorted(set(steps))  # one event per step at most
+    # the first event is the first step whose sub-steps went past the end
+    first = next(i for i, x in enumerate(xs) if x > 0.5) + 1
+    assert steps[0] <= first
+    assert "beyond the track limit 0.5 m" in railed.events[0].detail
+    railed.reset(rng, x0=np.zeros(4))
+    assert railed.events == []
+
+
+def test_the_rail_changes_nothing_until_the_cart_reaches_it():
+    free, railed = models.load("cartpole"), models.load("cartpole", track_limit=0.5)
+    rng = np.random.default_rng(1)
+    x0 = np.array([0.0, 0.0, 0.3, 0.0])
+    free.reset(rng, x0=x0)
+    railed.reset(rng, x0=x0)
+    for u in np.linspace(-0.3, 0.3, 10):
+        np.testing.assert_array_equal(free.step(np.array([u])), railed.step(np.array([u])))
+    assert railed.events == []
+
+
+def test_the_symbolic_cartpole_refuses_a_rail_and_bad_limits_are_refused():
+    from tk_casadi.errors import OptionError
+
+    with pytest.raises(OptionError, match="only the MuJoCo plant"):
+        models.load("cartpole_symbolic", track_limit=0.5)
+    with pytest.raises(OptionError, match="track_limit"):
+        CartPoleParams(track_limit=-1.0)
+
+
+def test_params_identity_leaves_out_the_rail_at_its_default():
+    """Result files written before track_limit existed keep their configuration hashes."""
+    import dataclasses
+
+    from tk_casadi.plant import params_identity
+
+    d = params_identity(CartPoleParams())
+    assert "track_limit" not in d and len(d) == len(dataclasses.fields(CartPoleParams)) - 1
+    assert models.load("cartpole", **d).params == CartPoleParams()
+    railed = params_identity(CartPoleParams(track_limit=0.5))
+    assert railed["track_limit"] == 0.5
+    assert models.load("cartpole", **railed).params.track_limit == 0.5
