@@ -280,7 +280,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--episode-steps", type=int, default=None)
     ap.add_argument("--max-iter", type=int, default=150)
-    ap.add_argument("--max-time", type=float, default=120.0)
+    ap.add_argument("--max-time", type=float, default=3000.0,
+                    help="wall-clock seconds per IPOPT solve: large, so that the results do "
+                         "not depend on the machine's load")
     ap.add_argument("--random-starts", type=int, default=1)
     ap.add_argument("--planning-std-scale", type=float, default=1.5)
     ap.add_argument("--eval-trials", type=int, default=50)

@@ -187,3 +187,47 @@ def test_limit_blas_threads_sets_one_thread_unless_the_user_sized_the_pools():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, check=True).stdout.split()
     assert out[0] == "None"
+
+
+# ------------------------------------------------------------- chance constraints (issue 27)
+def test_parse_constraint_reads_names_indices_open_sides_and_risks():
+    import math
+
+    import pytest
+
+    from tk_casadi.cli.common import parse_constraint
+    from tk_casadi.errors import OptionError
+
+    names = ("x", "x_dot", "theta", "theta_dot")
+    b = parse_constraint("x0:-1.0:1.0", names, risk=0.1, kappa="cantelli")
+    assert (b.index, b.lower, b.upper, b.risk, b.kappa) == (0, -1.0, 1.0, 0.1, "cantelli")
+    b = parse_constraint("theta_dot::20:0.01", names)
+    assert (b.index, b.lower, b.upper, b.risk) == (3, -math.inf, 20.0, 0.01)
+    for text, message in [("x:1", "STATE:LOWER:UPPER"), ("y:0:1", "unknown state 'y'"),
+                          ("x9:0:1", "unknown state"), ("x:a:1", "LOWER must be a number"),
+                          ("x:1:0", "lower must be below upper"), ("x::", "finite"),
+                          ("x:0:1:0.9", "risk")]:
+        with pytest.raises(OptionError, match=message):
+            parse_constraint(text, names)
+
+
+def test_learn_with_the_rail_as_a_constraint_records_events_and_feasibility(tmp_path, capsys):
+    out_json = tmp_path / "run.json"
+    rc = main(["learn", "--plant", "cartpole", "--param", "track_limit=0.3", "--constrained",
+               "--constraint", "theta_dot::25", "--episodes", "1", "--basis", "4",
+               "--horizon", "6", "--max-iter", "3", "--out", str(out_json)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "constraint: x in [-0.3, 0.3] with probability >= 0.95" in out
+    assert "constraint: theta_dot in [-inf, 25]" in out
+    log = json.loads(out_json.read_text())
+    assert [c["kappa"] for c in log["options"]["constraints"]] == ["gaussian", "gaussian"]
+    per_episode = log["constraints"]
+    assert len(per_episode) == 2 and isinstance(per_episode[1]["search_feasible"], bool)
+    # 6 random steps rarely reach 0.3 m, but every recorded event is the rail's
+    assert all(e["kind"] == "track_limit" for ep in per_episode for e in ep["events"])
+
+
+def test_constrained_needs_a_plant_that_states_limits(capsys):
+    assert main(["learn", "--plant", "cartpole", "--constrained", "--episodes", "1"]) == 2
+    assert "states no limits" in capsys.readouterr().err

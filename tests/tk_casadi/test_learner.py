@@ -346,3 +346,44 @@ def test_imitate_clones_the_quadcopter_autopilot_into_a_linear_policy():
 
     with pytest.raises(DataError, match="noise"):
         learner.imitate(pilot.action, np.random.default_rng(0), noise=(-0.1,))
+
+
+def test_constraints_reach_every_search_and_the_plants_events_every_record(monkeypatch):
+    """LearnerOptions.constraints are passed to each PolicySearch; each record carries the
+    search's feasibility and the events the plant recorded in that episode."""
+    import tk_casadi.learner as learner_module
+    from tk_casadi.constraints import StateBound
+    from tk_casadi.errors import OptionError
+    from tk_casadi.plant import PlantEvent
+
+    with pytest.raises(OptionError, match="tuple of StateBound"):
+        LearnerOptions(constraints=((0, -1.0, 1.0),))
+    bound = StateBound(0, -2.0, 2.0)
+    seen = []
+    real = learner_module.PolicySearch
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("constraints"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "PolicySearch", spy)
+
+    class Eventful(type(models.load("cartpole_symbolic"))):
+        def _advance(self, x, u):
+            x_next = super()._advance(x, u)
+            if self._steps % 5 == 4:  # the 5th, 10th, ... step of each episode
+                self._limit_reached(0, "a test event")
+            return x_next
+
+    plant = Eventful()
+    plant.state_limits = (models.load("cartpole", track_limit=9.0).state_limits[0],)
+    opts = LearnerOptions(episodes=1, constraints=[bound], **SMALL)
+    assert opts.constraints == (bound,) and opts.identity()["constraints"]
+    log = Learner(plant, opts).run(np.random.default_rng(0))
+    assert seen == [(bound,)]
+    for rec in log.records:
+        assert [e.step for e in rec.events] == [5, 10]
+        assert all(isinstance(e, PlantEvent) and e.kind == "track_limit" for e in rec.events)
+    assert isinstance(log.records[-1].search_feasible, bool)
+    assert np.isfinite(log.records[-1].search_constraint_violation)
+    assert np.isnan(log.records[0].search_constraint_violation)
