@@ -2,10 +2,10 @@
 
 The swing-up study's task and learner settings (``studies/cartpole_swingup.py``: one
 random 4 s episode, four controlled ones, 50 RBFs, horizon 40, the issue 9 search with one
-random start, planning from the initial distribution with its std scaled by 1.5), on the
-dm-control cart-pole with its rail put back at ``|x| <= --track-limit`` (MuJoCo enforces it;
-each step in which the cart reaches it is a ``"track_limit"`` event of the episode). Two
-arms, each at every seed:
+random start), except that the search plans from the plant's own initial distribution
+(the swing-up study widens it by 1.5), on the dm-control cart-pole with its rail put back
+at ``|x| <= --track-limit`` (MuJoCo enforces it; each step in which the cart reaches it is a
+``"track_limit"`` event of the episode). Two arms, each at every seed:
 
 ``unconstrained``
     the learner as in the swing-up study: it does not know about the rail;
@@ -284,7 +284,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="wall-clock seconds per IPOPT solve: large, so that the results do "
                          "not depend on the machine's load")
     ap.add_argument("--random-starts", type=int, default=1)
-    ap.add_argument("--planning-std-scale", type=float, default=1.5)
+    ap.add_argument("--planning-std-scale", type=float, default=1.0,
+                    help="plan from the initial distribution with its std scaled by this (1, "
+                         "PILCO's: the swing-up study's 1.5 and the chance constraint "
+                         "together left no room for a swing-up on a 0.5 m track)")
     ap.add_argument("--eval-trials", type=int, default=50)
     ap.add_argument("--workers", type=int, default=1,
                     help="processes per search (results do not depend on it)")
