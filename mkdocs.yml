@@ -56,6 +56,7 @@ nav:
       - MPC with a transferred GP model: tutorials/mpc_gp.py
   - Guides:
       - Trapper Keeper transfer: transfer.md
+      - State constraints (chance constraints): constraints.md
       - Export: export.md
       - Developing: developing.md
   - Reference notes:

@@ -195,3 +195,31 @@ def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(t
     assert result["config"]["seed"] == 0 and len(result["config_hash"]) == 64
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "seed 0: done earlier" in again.stdout
+
+
+def test_constrained_swingup_quick_runs_both_arms_and_resumes(tmp_path):
+    """The constrained swing-up study at CI size: both arms, their evaluation episodes and
+    the summary; a rerun reuses the result files."""
+    out = tmp_path / "constrained"
+    cmd = [sys.executable, "-m", "studies.constrained_swingup", "--quick", "--out", str(out)]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable")
+    first = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600,
+                           cwd=ROOT)
+    assert first.returncode == 0, first.stderr
+    folder = Path(str(out) + "_quick")
+    for arm in ("unconstrained", "constrained"):
+        rec = json.loads((folder / f"{arm}_seed_0.json").read_text())
+        assert rec["config"]["arm"] == arm and rec["config"]["track_limit"] == 0.5
+        ev = rec["evaluation"]
+        assert len(ev["violated"]) == 3 and all(isinstance(v, bool) for v in ev["violated"])
+        # an episode violates when the cart reached the rail in some step; a step that
+        # ends beyond it is one (the events are checked at every MuJoCo step, so a step
+        # that ends back inside can be one too)
+        assert ev["violated"] == [n > 0 for n in ev["rail_steps"]]
+        assert all(v for v, x in zip(ev["violated"], ev["max_abs_x"], strict=True) if x > 0.5)
+        assert len(rec["search_feasible"]) == 1
+    assert "violates the track limit in" in first.stdout
+    assert "search CPU, constrained / unconstrained" in first.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600,
+                           cwd=ROOT)
+    assert again.returncode == 0 and again.stdout.count("done earlier") == 2

@@ -19,7 +19,7 @@ WRITES = {
     "gp_dynamics.py": [],
     "pilco_cartpole.py": ["pilco_cartpole.png", "pilco_cartpole_run.json"],
     "export_c.py": ["cartpole_export/manifest.json", "cartpole_export/c/cartpole_example"],
-    "mpc_gp.py": ["mpc_gp.png", "mpc_export/manifest.json"],
+    "mpc_gp.py": ["mpc_gp.png", "mpc_gp_track.png", "mpc_export/manifest.json"],
     "transfer_cartpole.py": ["transfer_filters.png", "transfer_prototypes.png",
                              "transfer_curves.png", "transfer_cartpole.json"],
     "quadcopter_helicopter.py": ["aircraft_autopilot.png", "aircraft_dynamics_difference.png",

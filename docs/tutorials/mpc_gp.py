@@ -34,6 +34,11 @@
 # gradient is informative from the bottom, plus a small action penalty. The first action
 # is applied, the solution is shifted and reused as the next initial guess.
 #
+# The last part puts the cart on a **finite track** (the dm-control rail back at
+# `|x| <= 0.35 m`) and gives the MPC the same chance constraint the policy search keeps
+# (`tk_casadi.constraints.StateBound`, see the constraints guide): `|x_k| <= L` with
+# probability `>= 0.95` at every predicted step, through a propagated variance.
+#
 # `--quick` (or `TK_CASADI_QUICK=1`) runs one start for 3 s instead of ten starts for
 # 4 s each.
 
@@ -69,11 +74,13 @@ import numpy as np  # noqa: E402
 
 import models  # noqa: E402
 from tk_casadi import export as ex  # noqa: E402
+from tk_casadi.constraints import StateBound, nlp_constraints  # noqa: E402
 from tk_casadi.errors import DataError  # noqa: E402
 from tk_casadi.results import config_hash, read_json  # noqa: E402
 from tk_casadi.transfer import ALGORITHMS, load_source, rpt, shipped_source  # noqa: E402
 
 STARTS = 1 if QUICK else 10      # initial states drawn from the plant's distribution
+TRACK = 0.35                     # m, half length of the rail in the last part
 STEPS = 30 if QUICK else 40      # closed-loop steps (dt = 0.1 s)
 HORIZON = 15                     # MPC prediction steps (1.5 s)
 WIDTH = 0.5                      # m, width of the MPC's saturating cost
@@ -174,34 +181,63 @@ def tip_error(x):
     return ca.vertcat(x[0] + l * ca.sin(x[2]), -l * ca.cos(x[2]) - l)
 
 
-opti = ca.Opti()
-X = opti.variable(D, HORIZON + 1)
-U = opti.variable(F, HORIZON)
-x_now = opti.parameter(D)
-cost = 0
-opti.subject_to(X[:, 0] == x_now)
-for k in range(HORIZON):
-    opti.subject_to(X[:, k + 1] == dynamics(X[:, k], U[:, k])[0])
-    cost += 1 - ca.exp(-ca.sumsqr(tip_error(X[:, k + 1])) / (2 * WIDTH**2))
-    cost += RHO * ca.sumsqr(U[:, k])
-opti.subject_to(opti.bounded(plant.action_low[0], U, plant.action_high[0]))
-opti.minimize(cost)
-# expand: evaluate the NLP as a scalar (SX) graph, ~1.4x faster here than the MX graph
-opti.solver("ipopt", {"print_time": False, "expand": True},
-            {"print_level": 0, "sb": "yes", "max_iter": 100, "tol": 1e-6,
-             "acceptable_tol": 1e-4})
+# one step of the model with the Jacobian of its mean with respect to the state, for the
+# variance propagation of the constrained MPC below
+xs, us = ca.MX.sym("x", D), ca.MX.sym("u", F)
+mean_s, var_s = dynamics(xs, us)
+dynamics_jac = ca.Function("dynamics_jac", [xs, us], [mean_s, var_s, ca.jacobian(mean_s, xs)])
+
+
+def build_mpc(bounds=()):
+    """The MPC's Opti problem (built once): variables, parameter and solver; with
+    ``bounds`` (StateBound), their chance constraints on the predicted states."""
+    opti = ca.Opti()
+    X = opti.variable(D, HORIZON + 1)
+    U = opti.variable(F, HORIZON)
+    x_now = opti.parameter(D)
+    cost = 0
+    opti.subject_to(X[:, 0] == x_now)
+    S = ca.MX.zeros(D, D)   # the measured state is known: no variance at k = 0
+    variances = []
+    for k in range(HORIZON):
+        if bounds:
+            mean, var, A = dynamics_jac(X[:, k], U[:, k])
+        else:
+            mean = dynamics(X[:, k], U[:, k])[0]
+        opti.subject_to(X[:, k + 1] == mean)
+        cost += 1 - ca.exp(-ca.sumsqr(tip_error(X[:, k + 1])) / (2 * WIDTH**2))
+        cost += RHO * ca.sumsqr(U[:, k])
+        if bounds:
+            # linearised propagation along the plan: S' = A S A^T + diag(latent variance)
+            S = ca.mtimes([A, S, A.T]) + ca.diag(var)
+            variances.append(ca.diag(S))
+    if bounds:
+        g = nlp_constraints(bounds, X[:, 1:], ca.horzcat(*variances))
+        opti.subject_to(g <= 0)
+    opti.subject_to(opti.bounded(plant.action_low[0], U, plant.action_high[0]))
+    opti.minimize(cost)
+    # expand: evaluate the NLP as a scalar (SX) graph, ~1.4x faster here than the MX graph
+    opti.solver("ipopt", {"print_time": False, "expand": True},
+                {"print_level": 0, "sb": "yes", "max_iter": 100, "tol": 1e-6,
+                 "acceptable_tol": 1e-4})
+    return opti, X, U, x_now
+
+
+FREE = build_mpc()
 
 
 class MPC:
     """Receding-horizon controller with a shifted warm start."""
 
-    def __init__(self, x0: np.ndarray) -> None:
+    def __init__(self, x0: np.ndarray, problem=FREE) -> None:
+        self.problem = problem
         self.X = np.tile(np.asarray(x0, float)[:, None], (1, HORIZON + 1))
         self.U = np.zeros((F, HORIZON))
         self.iterations: list[int] = []
         self.seconds: list[float] = []
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
+        opti, X, U, x_now = self.problem
         self.X[:, 0] = x
         opti.set_value(x_now, x)
         opti.set_initial(X, self.X)
@@ -227,11 +263,11 @@ class MPC:
 # initial-state distribution `N(0, 0.1^2 I)` (pole hanging down).
 
 # %%
-def run(controller, x0: np.ndarray) -> np.ndarray:
-    x = plant.reset(np.random.default_rng(0), x0=x0)
+def run(controller, x0: np.ndarray, on=plant) -> np.ndarray:
+    x = on.reset(np.random.default_rng(0), x0=x0)
     states = [x]
     for _ in range(STEPS):
-        x = plant.step(np.clip(controller(x), plant.action_low, plant.action_high))
+        x = on.step(np.clip(controller(x), on.action_low, on.action_high))
         states.append(x)
     return np.array(states)
 
@@ -297,6 +333,60 @@ fig.suptitle("closed loop, cart-pole with a 1.0 kg pole: MPC on the transferred 
              "mean vs the RBF policy of the same run")
 fig.tight_layout()
 fig.savefig(OUT / "mpc_gp.png", dpi=110)
+plt.show()
+
+# %% [markdown]
+# ## On a finite track: the MPC with a chance constraint
+#
+# The same simulator with its rail back at `|x| <= 0.35 m` (`track_limit`; MuJoCo's joint
+# limit stops the cart, and every step in which it reaches the end is a `track_limit`
+# event of the plant). The unconstrained MPC above moves the cart further than that
+# while it swings the pole up. The constrained MPC adds, for every predicted step `k`,
+#
+#     m_k + kappa sqrt(S_k) <= 0.35   and   -0.35 <= m_k - kappa sqrt(S_k)
+#
+# on the cart position, with `kappa = 1.96` (a risk of 0.05 split over the two sides; the
+# Gaussian quantile) and `S_k` the variance propagated along the plan by linearising the
+# GP mean, `S_{k+1} = A_k S_k A_k^T + diag(var_k)` with `A_k` its Jacobian and `var_k` its
+# latent variance (the policy search propagates by moment matching instead, which the MPC
+# cannot afford at every control step). The rows are those of the policy search's
+# `StateBound`, one per step (`aggregate="none"`: here the states are NLP variables, so
+# each row's Jacobian is cheap).
+
+# %%
+railed = models.load(bundle.plant.name, **dict(bundle.plant.params, track_limit=TRACK))
+track = StateBound(0, -TRACK, TRACK, risk=0.05, aggregate="none")
+CONSTRAINED = build_mpc([track])
+on_track = []
+for i, x0 in enumerate(starts):
+    free, constrained = MPC(x0), MPC(x0, CONSTRAINED)
+    X_free = run(free, x0, railed)
+    hits_free = len(railed.events)
+    X_con = run(constrained, x0, railed)
+    hits_con = len(railed.events)
+    on_track.append((X_free, X_con, hits_free, hits_con))
+    print(f"start {i}: steps at the rail: MPC {hits_free}, constrained MPC {hits_con}; "
+          f"max |x| {np.abs(X_free[:, 0]).max():.3f} / {np.abs(X_con[:, 0]).max():.3f} m; "
+          f"reward {reward(X_free):5.1f} / {reward(X_con):5.1f} (constrained: median "
+          f"{np.median(constrained.seconds):.2f} s per step)")
+assert on_track[0][2] > 0, "the unconstrained MPC did not reach the rail"
+assert on_track[0][3] == 0, "the constrained MPC reached the rail"
+
+# %%
+fig, ax = plt.subplots(figsize=(6, 3.2))
+for i, (X_free, X_con, _, _) in enumerate(on_track):
+    kw = {"alpha": 0.8 if i == 0 else 0.3, "lw": 1.5 if i == 0 else 0.8}
+    ax.plot(t, X_free[:, 0], "C0", label="MPC" if i == 0 else None, **kw)
+    ax.plot(t, X_con[:, 0], "C2", label="MPC with the chance constraint" if i == 0 else None,
+            **kw)
+for y in (-TRACK, TRACK):
+    ax.axhline(y, color="k", lw=0.8)
+ax.set_xlabel("time (s)")
+ax.set_ylabel("cart position x (m)")
+ax.legend(fontsize=8)
+ax.set_title(f"the rail at |x| <= {TRACK} m")
+fig.tight_layout()
+fig.savefig(OUT / "mpc_gp_track.png", dpi=110)
 plt.show()
 
 # %% [markdown]
