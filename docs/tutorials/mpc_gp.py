@@ -188,39 +188,42 @@ mean_s, var_s = dynamics(xs, us)
 dynamics_jac = ca.Function("dynamics_jac", [xs, us], [mean_s, var_s, ca.jacobian(mean_s, xs)])
 
 
+def plan_variances(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """State variances (D, N) along a plan, linearised: ``S_0 = 0`` (the state is measured),
+    ``S_{k+1} = A_k S_k A_k^T + diag(var_k)`` with ``A_k`` the Jacobian of the GP mean and
+    ``var_k`` its latent variance at ``(X_k, U_k)``."""
+    S, out = np.zeros((D, D)), []
+    for k in range(HORIZON):
+        _, var, A = (np.array(v, dtype=float) for v in dynamics_jac(X[:, k], U[:, k]))
+        S = A @ S @ A.T + np.diag(var.ravel())
+        out.append(np.diag(S))
+    return np.array(out).T
+
+
 def build_mpc(bounds=()):
-    """The MPC's Opti problem (built once): variables, parameter and solver; with
-    ``bounds`` (StateBound), their chance constraints on the predicted states."""
+    """The MPC's Opti problem (built once): variables, parameters and solver; with
+    ``bounds`` (StateBound), their chance constraints on the predicted states, whose
+    variances are a parameter set before each solve."""
     opti = ca.Opti()
     X = opti.variable(D, HORIZON + 1)
     U = opti.variable(F, HORIZON)
     x_now = opti.parameter(D)
+    V = opti.parameter(D, HORIZON) if bounds else None
     cost = 0
     opti.subject_to(X[:, 0] == x_now)
-    S = ca.MX.zeros(D, D)   # the measured state is known: no variance at k = 0
-    variances = []
     for k in range(HORIZON):
-        if bounds:
-            mean, var, A = dynamics_jac(X[:, k], U[:, k])
-        else:
-            mean = dynamics(X[:, k], U[:, k])[0]
-        opti.subject_to(X[:, k + 1] == mean)
+        opti.subject_to(X[:, k + 1] == dynamics(X[:, k], U[:, k])[0])
         cost += 1 - ca.exp(-ca.sumsqr(tip_error(X[:, k + 1])) / (2 * WIDTH**2))
         cost += RHO * ca.sumsqr(U[:, k])
-        if bounds:
-            # linearised propagation along the plan: S' = A S A^T + diag(latent variance)
-            S = ca.mtimes([A, S, A.T]) + ca.diag(var)
-            variances.append(ca.diag(S))
     if bounds:
-        g = nlp_constraints(bounds, X[:, 1:], ca.horzcat(*variances))
-        opti.subject_to(g <= 0)
+        opti.subject_to(nlp_constraints(bounds, X[:, 1:], V) <= 0)
     opti.subject_to(opti.bounded(plant.action_low[0], U, plant.action_high[0]))
     opti.minimize(cost)
     # expand: evaluate the NLP as a scalar (SX) graph, ~1.4x faster here than the MX graph
     opti.solver("ipopt", {"print_time": False, "expand": True},
                 {"print_level": 0, "sb": "yes", "max_iter": 100, "tol": 1e-6,
                  "acceptable_tol": 1e-4})
-    return opti, X, U, x_now
+    return opti, X, U, x_now, V
 
 
 FREE = build_mpc()
@@ -237,9 +240,11 @@ class MPC:
         self.seconds: list[float] = []
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        opti, X, U, x_now = self.problem
+        opti, X, U, x_now, V = self.problem
         self.X[:, 0] = x
         opti.set_value(x_now, x)
+        if V is not None:  # the margins of this solve: variances along the shifted plan
+            opti.set_value(V, plan_variances(self.X, self.U))
         opti.set_initial(X, self.X)
         opti.set_initial(U, self.U)
         t0 = time.perf_counter()
@@ -346,10 +351,13 @@ plt.show()
 #     m_k + kappa sqrt(S_k) <= 0.35   and   -0.35 <= m_k - kappa sqrt(S_k)
 #
 # on the cart position, with `kappa = 1.96` (a risk of 0.05 split over the two sides; the
-# Gaussian quantile) and `S_k` the variance propagated along the plan by linearising the
-# GP mean, `S_{k+1} = A_k S_k A_k^T + diag(var_k)` with `A_k` its Jacobian and `var_k` its
-# latent variance (the policy search propagates by moment matching instead, which the MPC
-# cannot afford at every control step). The rows are those of the policy search's
+# Gaussian quantile) and `S_k` the variance propagated by linearising the GP mean,
+# `S_{k+1} = A_k S_k A_k^T + diag(var_k)` with `A_k` its Jacobian and `var_k` its latent
+# variance. The variances are evaluated along the previous plan (shifted) before each
+# solve and enter the NLP as parameters, so the constraints are on the planned means with
+# a margin fixed for that solve: with the variance propagation inside the NLP, its exact
+# Hessian (expanded to a scalar graph) took 4 GB and minutes to build. The policy search
+# propagates by moment matching instead. The rows are those of the policy search's
 # `StateBound`, one per step (`aggregate="none"`: here the states are NLP variables, so
 # each row's Jacobian is cheap).
 
