@@ -1,11 +1,12 @@
 """Cart-pole swing-up on a finite track: PILCO with and without chance constraints.
 
 The swing-up study's task and learner settings (``studies/cartpole_swingup.py``: one
-random 4 s episode, four controlled ones, 50 RBFs, horizon 40, the issue 9 search with one
-random start), except that the search plans from the plant's own initial distribution
-(the swing-up study widens it by 1.5), on the dm-control cart-pole with its rail put back
-at ``|x| <= --track-limit`` (MuJoCo enforces it; each step in which the cart reaches it is a
-``"track_limit"`` event of the episode). Two arms, each at every seed:
+random 4 s episode, 50 RBFs, horizon 40, the issue 9 search with one random start), except
+that there are six controlled episodes instead of four and that the search plans from the
+plant's own initial distribution (the swing-up study widens it by 1.5), on the dm-control
+cart-pole with its rail put back at ``|x| <= --track-limit`` (MuJoCo enforces it; each step
+in which the cart reaches it is a ``"track_limit"`` event of the episode). Two arms, each
+at every seed:
 
 ``unconstrained``
     the learner as in the swing-up study: it does not know about the rail;
@@ -275,7 +276,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
     ap.add_argument("--smoothing", type=float, default=0.25,
                     help="width of the constraint's smooth maximum, in standard deviations")
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=6,
+                    help="controlled episodes (the swing-up study has 4; on the 0.5 m track "
+                         "neither arm had learned after 4 at seeds 0-2)")
     ap.add_argument("--basis", type=int, default=50)
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--episode-steps", type=int, default=None)
