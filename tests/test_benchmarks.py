@@ -56,6 +56,14 @@ def test_bench_search_quick(tmp_path):
     assert out.count("value with gradient: CPU") == 4 and "same policy: " in out
 
 
+def test_bench_constraints_quick(tmp_path):
+    proc = _run(["-m", "benchmarks.bench_constraints", "--quick"], tmp_path, 300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "rail at 0.5 m: rewards" in out and "per evaluation, CPU s" in out
+    assert out.count("unconstrained return") == 2 and out.count("constrained return") == 4
+
+
 def test_bench_sparse_quick(tmp_path):
     proc = _run(["-m", "benchmarks.bench_sparse", "--quick"], tmp_path, 120)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
