@@ -12,8 +12,11 @@ at every seed:
     the learner as in the swing-up study: it does not know about the rail;
 ``constrained``
     every policy search keeps the chance constraint ``|x_t| <= L`` with probability
-    ``>= 1 - --risk`` at every predicted step (``tk_casadi.constraints.StateBound``, the
-    plant's own limit: ``bounds_from_plant``).
+    ``>= 1 - risk`` at every predicted step (``tk_casadi.constraints.StateBound``, the
+    plant's own limit: ``bounds_from_plant``), with the risk of ``--risk-schedule`` per
+    controlled episode (default 0.5, 0.5, 0.2, then ``--risk`` = 0.05: with 0.05 from the
+    start the first searches found only policies that keep the cart still, predicted
+    return 0.00, and learned nothing).
 
 Each arm's final policy is then run from ``--eval-trials`` fresh initial states (a
 generator of their own, ``[seed, 7919]``, the swing-up study's catch-rate starts): an
@@ -70,7 +73,8 @@ def learner_options(cfg: dict, arm: str, plant):
 
         bounds = bounds_from_plant(plant, risk=cfg["risk"], kappa=cfg["kappa"],
                                    smoothing=cfg["smoothing"])
-        opts = dataclasses.replace(opts, constraints=bounds)
+        schedule = tuple(cfg["risk_schedule"]) or None
+        opts = dataclasses.replace(opts, constraints=bounds, constraint_risk_schedule=schedule)
     return opts
 
 
@@ -135,9 +139,15 @@ def run_arm(arm: str, seed: int, cfg: dict, workers: int = 1) -> dict:
     }
 
 
+#: settings only the constrained arm uses (left out of the unconstrained arm's configuration)
+CONSTRAINT_SETTINGS = ("risk", "kappa", "smoothing", "risk_schedule")
+
+
 def run_config(cfg: dict, arm: str, seed: int) -> dict:
     """The configuration one result file is made by."""
-    return {"study": "constrained_swingup", "arm": arm, "seed": seed, **cfg}
+    own = {k: v for k, v in cfg.items()
+           if arm == "constrained" or k not in CONSTRAINT_SETTINGS}
+    return {"study": "constrained_swingup", "arm": arm, "seed": seed, **own}
 
 
 def check_result(cfg: dict):
@@ -260,7 +270,18 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "stall_tolerance": 1e-2, "watchdog": False, "lbfgs_initialization": "scalar2",
             "ipopt": {}, "planning_std_scale": args.planning_std_scale,
             "track_limit": args.track_limit, "risk": args.risk, "kappa": args.kappa,
-            "smoothing": args.smoothing, "eval_trials": args.eval_trials}
+            "smoothing": args.smoothing, "eval_trials": args.eval_trials,
+            "risk_schedule": _risks(args.risk_schedule, args.risk)}
+
+
+def _risks(text: str, final: float) -> list[float]:
+    """``--risk-schedule`` as a list of risks ending with ``final`` (empty: none)."""
+    try:
+        risks = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--risk-schedule expects comma-separated numbers, got {text!r}") \
+            from None
+    return risks + [final] if risks else []
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -273,6 +294,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--track-limit", type=float, default=0.5, help="rail half-length L (m)")
     ap.add_argument("--risk", type=float, default=0.05,
                     help="allowed probability of leaving the track at one predicted step")
+    ap.add_argument("--risk-schedule", default="0.5,0.5,0.2",
+                    help="risks of the first controlled episodes, before --risk holds "
+                         "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
     ap.add_argument("--smoothing", type=float, default=0.25,
                     help="width of the constraint's smooth maximum, in standard deviations")

@@ -40,7 +40,7 @@ from tk_casadi.plant import Plant, PlantEvent
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy, fit_to_demonstrations
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions
-from tk_casadi.validation import Fields, check_int
+from tk_casadi.validation import Fields, check_int, check_real
 
 __all__ = [
     "EpisodeRecord",
@@ -124,6 +124,14 @@ class LearnerOptions:
         (:class:`tk_casadi.constraints.StateBound`; e.g.
         ``tk_casadi.constraints.bounds_from_plant(plant)`` for the limits the plant
         states). Empty (default): the search has bounds on the policy parameters only.
+    constraint_risk_schedule : tuple of float, or None
+        The risk of every constraint at the 1st, 2nd, ... controlled episode (each in
+        (0, 0.5]); the last entry holds for the later ones. None: each bound's own
+        ``risk``. Early models are uncertain, so a tight chance constraint leaves only
+        policies that keep the predicted state's variance small, where the saturating
+        reward's expected value is flat (about 1e-5 per step for a pole hanging down):
+        the search has nothing to climb. A looser risk early lets the first episodes
+        explore (see ``docs/constraints.md``).
     """
 
     episodes: int = 5
@@ -141,6 +149,7 @@ class LearnerOptions:
     sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
     planning_std_scale: float = 1.0
     constraints: tuple[StateBound, ...] = ()
+    constraint_risk_schedule: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -169,6 +178,14 @@ class LearnerOptions:
                   f"must be a tuple of StateBound, got {self.constraints!r}",
                   field="constraints")
         object.__setattr__(self, "constraints", tuple(self.constraints))
+        if self.constraint_risk_schedule is not None:
+            rs = self.constraint_risk_schedule
+            f.require(isinstance(rs, (tuple, list)) and len(rs) > 0,
+                      f"must be a non-empty tuple of risks, got {rs!r}",
+                      field="constraint_risk_schedule")
+            object.__setattr__(self, "constraint_risk_schedule", tuple(
+                check_real(r, f"LearnerOptions.constraint_risk_schedule[{i}]", above=0.0,
+                           maximum=0.5) for i, r in enumerate(rs)))
         f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
                   f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
                   "(a sparse GP needs fewer inducing inputs than training points)",
@@ -201,6 +218,7 @@ LATER_OPTIONS = {
     "sparse_gp.gp.hessian": "limited-memory",
     "search.value_with_gradient": True,
     "constraints": (),
+    "constraint_risk_schedule": None,
 }
 
 
@@ -615,8 +633,12 @@ class Learner:
             log_hyp = model.log_hyp
             t_fit = time.perf_counter() - t0
             t0 = time.perf_counter()
+            constraints = o.constraints
+            if o.constraint_risk_schedule is not None:
+                risk = o.constraint_risk_schedule[min(k, len(o.constraint_risk_schedule) - 1)]
+                constraints = tuple(replace(b, risk=risk) for b in constraints)
             search = PolicySearch(DynamicsData.from_model(model), self.policy, spec,
-                                  o.search, constraints=o.constraints)
+                                  o.search, constraints=constraints)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SearchWarning)  # status is recorded below
                 res = search.solve(theta, m0, s0, rng)

@@ -188,14 +188,15 @@ mean_s, var_s = dynamics(xs, us)
 dynamics_jac = ca.Function("dynamics_jac", [xs, us], [mean_s, var_s, ca.jacobian(mean_s, xs)])
 
 
-def plan_variances(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+def plan_variances(X: np.ndarray, U: np.ndarray, error_var: np.ndarray) -> np.ndarray:
     """State variances (D, N) along a plan, linearised: ``S_0 = 0`` (the state is measured),
-    ``S_{k+1} = A_k S_k A_k^T + diag(var_k)`` with ``A_k`` the Jacobian of the GP mean and
-    ``var_k`` its latent variance at ``(X_k, U_k)``."""
+    ``S_{k+1} = A_k S_k A_k^T + diag(var_k + error_var)`` with ``A_k`` the Jacobian of the
+    GP mean and ``var_k`` its latent variance at ``(X_k, U_k)``, and ``error_var`` (D,) the
+    variance of the model's one-step errors measured on the plant so far."""
     S, out = np.zeros((D, D)), []
     for k in range(HORIZON):
         _, var, A = (np.array(v, dtype=float) for v in dynamics_jac(X[:, k], U[:, k]))
-        S = A @ S @ A.T + np.diag(var.ravel())
+        S = A @ S @ A.T + np.diag(var.ravel() + error_var)
         out.append(np.diag(S))
     return np.array(out).T
 
@@ -238,13 +239,18 @@ class MPC:
         self.U = np.zeros((F, HORIZON))
         self.iterations: list[int] = []
         self.seconds: list[float] = []
+        self.errors: list[np.ndarray] = []  # the model's one-step errors on the plant
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         opti, X, U, x_now, V = self.problem
+        if self.iterations:  # the last plan's first prediction against what happened
+            self.errors.append(x - self.X[:, 0])
         self.X[:, 0] = x
         opti.set_value(x_now, x)
         if V is not None:  # the margins of this solve: variances along the shifted plan
-            opti.set_value(V, plan_variances(self.X, self.U))
+            error_var = np.mean(np.square(self.errors), axis=0) if self.errors \
+                else np.zeros(D)
+            opti.set_value(V, plan_variances(self.X, self.U, error_var))
         opti.set_initial(X, self.X)
         opti.set_initial(U, self.U)
         t0 = time.perf_counter()
@@ -353,14 +359,23 @@ plt.show()
 #
 # on the cart position, with `kappa = 1.96` (a risk of 0.05 split over the two sides; the
 # Gaussian quantile) and `S_k` the variance propagated by linearising the GP mean,
-# `S_{k+1} = A_k S_k A_k^T + diag(var_k)` with `A_k` its Jacobian and `var_k` its latent
-# variance. The variances are evaluated along the previous plan (shifted) before each
-# solve and enter the NLP as parameters, so the constraints are on the planned means with
-# a margin fixed for that solve: with the variance propagation inside the NLP, its exact
-# Hessian (expanded to a scalar graph) took 4 GB and minutes to build. The policy search
-# propagates by moment matching instead. The rows are those of the policy search's
-# `StateBound`, one per step (`aggregate="none"`: here the states are NLP variables, so
-# each row's Jacobian is cheap).
+# `S_{k+1} = A_k S_k A_k^T + diag(var_k + e)` with `A_k` its Jacobian, `var_k` its latent
+# variance and `e` the variance of the model's one-step errors on the plant, measured by
+# the controller as it runs (the shifted plan's first state against the state that
+# followed; zero before the first step). The GP's own variance is not enough: near its
+# data it is tiny (its noise standard deviation for `x` is 0.2 mm per step), while the
+# transferred model's mean is off the heavy pole's physics by up to centimetres over a
+# swing, and with the GP's variance alone the constrained MPC reached the rail in 4 steps
+# against the free MPC's 5. A constraint on the model's prediction is only as good as the
+# model (see "What moment matching's Gaussian can and cannot promise" in the constraints
+# guide).
+#
+# The variances are evaluated along the previous plan (shifted) before each solve and enter
+# the NLP as parameters, so each solve constrains the planned means with a fixed margin:
+# with the propagation inside the NLP, its exact Hessian (expanded to a scalar graph) took
+# 4 GB and minutes to build. (The policy search propagates by moment matching instead.)
+# The rows are those of the policy search's `StateBound`, one per step
+# (`aggregate="none"`: here the states are NLP variables, so each row's Jacobian is cheap).
 
 # %%
 railed = models.load(bundle.plant.name, **dict(bundle.plant.params, track_limit=TRACK))
@@ -382,15 +397,6 @@ print(f"steps at the rail over {STARTS} starts: MPC {sum(r[2] for r in on_track)
       f"constrained MPC {sum(r[3] for r in on_track)}")
 assert on_track[0][2] > 0, "the unconstrained MPC did not reach the rail"
 assert on_track[0][3] < on_track[0][2], "the constrained MPC reached the rail as often"
-
-# %% [markdown]
-# What the chance constraint cannot see is the model's bias. The GP's latent variance of
-# the cart's one-step change is tiny near its data (its noise standard deviation for
-# `x` is 0.2 mm), so the margin `kappa sqrt(S_k)` is a few millimetres over the 1.5 s
-# horizon, while the transferred model's mean is off the heavy pole's physics by more
-# than that over a swing: a constraint on the model's prediction is only as good as the
-# model (see "What moment matching's Gaussian can and cannot promise" in the constraints
-# guide).
 
 # %%
 fig, ax = plt.subplots(figsize=(6, 3.2))
