@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -387,3 +388,30 @@ def test_constraints_reach_every_search_and_the_plants_events_every_record(monke
     assert isinstance(log.records[-1].search_feasible, bool)
     assert np.isfinite(log.records[-1].search_constraint_violation)
     assert np.isnan(log.records[0].search_constraint_violation)
+
+
+def test_the_risk_schedule_sets_each_searchs_risk(monkeypatch, plant):
+    import tk_casadi.learner as learner_module
+    from tk_casadi.constraints import StateBound
+    from tk_casadi.errors import OptionError
+
+    for bad in ((), (0.0,), (0.6,), ("a",)):
+        with pytest.raises(OptionError, match="constraint_risk_schedule"):
+            LearnerOptions(constraint_risk_schedule=bad)
+    seen = []
+    real = learner_module.PolicySearch
+
+    def spy(*args, **kwargs):
+        seen.append([b.risk for b in kwargs["constraints"]])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "PolicySearch", spy)
+    bounds = (StateBound(0, -3.0, 3.0, risk=0.05), StateBound(1, upper=9.0, risk=0.01))
+    opts = LearnerOptions(episodes=3, constraints=bounds, constraint_risk_schedule=(0.5, 0.2),
+                          **dict(SMALL, search=SearchOptions(max_iter=2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        Learner(plant, opts).run(np.random.default_rng(1))
+    assert seen == [[0.5, 0.5], [0.2, 0.2], [0.2, 0.2]]  # the last entry holds
+    assert opts.identity()["constraint_risk_schedule"] == (0.5, 0.2)
+    assert "constraint_risk_schedule" not in LearnerOptions().identity()
