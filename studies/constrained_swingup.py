@@ -14,9 +14,10 @@ at every seed:
     every policy search keeps the chance constraint ``|x_t| <= L`` with probability
     ``>= 1 - risk`` at every predicted step (``tk_casadi.constraints.StateBound``, the
     plant's own limit: ``bounds_from_plant``), with the risk of ``--risk-schedule`` per
-    controlled episode (default 0.5, 0.5, 0.2, then ``--risk`` = 0.05: with 0.05 from the
-    start the first searches found only policies that keep the cart still, predicted
-    return 0.00, and learned nothing).
+    controlled episode: by default 1 for the first three (a margin of zero: the predicted
+    mean must stay on the track), then ``--risk`` = 0.05. With 0.05 from the start (seeds
+    0-2) and with 0.5, 0.5, 0.2 (seeds 0, 1, 5) the first searches found mostly policies
+    that keep the cart still, predicted returns 0.00-0.2, and learned little.
 
 Each arm's final policy is then run from ``--eval-trials`` fresh initial states (a
 generator of their own, ``[seed, 7919]``, the swing-up study's catch-rate starts): an
@@ -294,7 +295,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--track-limit", type=float, default=0.5, help="rail half-length L (m)")
     ap.add_argument("--risk", type=float, default=0.05,
                     help="allowed probability of leaving the track at one predicted step")
-    ap.add_argument("--risk-schedule", default="0.5,0.5,0.2",
+    ap.add_argument("--risk-schedule", default="1,1,1",
                     help="risks of the first controlled episodes, before --risk holds "
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))

@@ -111,9 +111,10 @@ class StateBound:
         The bounds in the state's units; ``-inf`` / ``inf`` (or None, as JSON stores them)
         for a one-sided bound (at least one finite, ``lower < upper``).
     risk : float
-        Allowed probability of leaving ``[lower, upper]`` at one step, in (0, 0.5]. A
-        two-sided bound splits it evenly between its sides (Boole's inequality), so each
-        side's margin is ``kappa(risk / 2)``.
+        Allowed probability of leaving ``[lower, upper]`` at one step: in (0, 0.5] for a
+        one-sided bound, (0, 1] for a two-sided one, which splits it evenly between its
+        sides (Boole's inequality), so each side's margin is ``kappa(risk / 2)``. The
+        largest risk of each kind gives a margin of zero: a constraint on the mean.
     kappa : str
         ``"gaussian"`` (default) or ``"cantelli"`` (see :func:`kappa`). The Gaussian
         quantile is the default because the predicted state *is* a Gaussian: moment
@@ -160,10 +161,13 @@ class StateBound:
                   f"needs a finite lower or upper bound, got [{self.lower}, {self.upper}]")
         f.require(self.lower < self.upper,
                   f"lower must be below upper, got [{self.lower}, {self.upper}]")
-        f.real("risk", above=0.0, maximum=0.5)
+        f.real("risk", above=0.0, maximum=1.0)
         f.choice("kappa", KAPPAS)
         f.choice("aggregate", ("smooth-max", "none"))
         f.real("smoothing", above=0.0)
+        f.require(self.risk / len(self.sides) <= 0.5,
+                  f"= {self.risk} is above 0.5 on a side (a one-sided bound allows at most "
+                  f"0.5, a two-sided one 1)", field="risk")
 
     @classmethod
     def from_limit(cls, limit: StateLimit, risk: float = 0.05, kappa: str = "gaussian",

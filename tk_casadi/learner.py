@@ -25,6 +25,7 @@ from tk_casadi.errors import (
     DataError,
     EpisodeWarning,
     NonFiniteStateError,
+    OptionError,
     PhysicsError,
     SearchWarning,
 )
@@ -125,13 +126,14 @@ class LearnerOptions:
         ``tk_casadi.constraints.bounds_from_plant(plant)`` for the limits the plant
         states). Empty (default): the search has bounds on the policy parameters only.
     constraint_risk_schedule : tuple of float, or None
-        The risk of every constraint at the 1st, 2nd, ... controlled episode (each in
-        (0, 0.5]); the last entry holds for the later ones. None: each bound's own
-        ``risk``. Early models are uncertain, so a tight chance constraint leaves only
-        policies that keep the predicted state's variance small, where the saturating
-        reward's expected value is flat (about 1e-5 per step for a pole hanging down):
-        the search has nothing to climb. A looser risk early lets the first episodes
-        explore (see ``docs/constraints.md``).
+        The risk of every constraint at the 1st, 2nd, ... controlled episode (each a valid
+        ``StateBound.risk`` for every bound: up to 0.5 one-sided, 1 two-sided, where the
+        largest makes the constraint one on the predicted mean); the last entry holds for
+        the later ones. None: each bound's own ``risk``. Early models are uncertain, so a
+        tight chance constraint leaves only policies that keep the predicted state's
+        variance small, where the saturating reward's expected value is flat (about 1e-5
+        per step for a pole hanging down): the search has nothing to climb. A looser risk
+        early lets the first episodes explore (see ``docs/constraints.md``).
     """
 
     episodes: int = 5
@@ -185,7 +187,14 @@ class LearnerOptions:
                       field="constraint_risk_schedule")
             object.__setattr__(self, "constraint_risk_schedule", tuple(
                 check_real(r, f"LearnerOptions.constraint_risk_schedule[{i}]", above=0.0,
-                           maximum=0.5) for i, r in enumerate(rs)))
+                           maximum=1.0) for i, r in enumerate(rs)))
+            for i, r in enumerate(self.constraint_risk_schedule):
+                for b in self.constraints:
+                    try:
+                        replace(b, risk=r)
+                    except OptionError as exc:
+                        raise OptionError(f"LearnerOptions.constraint_risk_schedule[{i}] = "
+                                          f"{r} for {b}: {exc}") from None
         f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
                   f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
                   "(a sparse GP needs fewer inducing inputs than training points)",

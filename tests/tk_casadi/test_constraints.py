@@ -80,7 +80,8 @@ def test_cantellis_margin_is_attained_by_a_two_point_distribution():
     ({"index": 0}, "finite lower or upper"),
     ({"index": 0, "lower": 1.0, "upper": 1.0}, "lower must be below upper"),
     ({"index": 0, "upper": 1.0, "risk": 0.0}, "risk"),
-    ({"index": 0, "upper": 1.0, "risk": 0.6}, "risk"),
+    ({"index": 0, "upper": 1.0, "risk": 0.6}, "above 0.5 on a side"),
+    ({"index": 0, "lower": -1.0, "upper": 1.0, "risk": 1.1}, "risk"),
     ({"index": 0, "upper": 1.0, "kappa": "chebyshev"}, "kappa"),
     ({"index": 0, "upper": 1.0, "aggregate": "max"}, "aggregate"),
     ({"index": 0, "upper": 1.0, "smoothing": 0.0}, "smoothing"),
@@ -96,6 +97,8 @@ def test_two_sided_bounds_split_the_risk_and_json_nulls_are_open_sides():
     two = StateBound(0, -1.0, 1.0, risk=0.05)
     assert two.sides == ((1.0, 1.0), (-1.0, -1.0))
     assert two.margin == pytest.approx(stats.norm.ppf(1 - 0.025), rel=1e-12)
+    assert StateBound(0, -1.0, 1.0, risk=1.0).margin == 0.0  # the mean's constraint
+    assert StateBound(0, upper=1.0, risk=0.5).margin == 0.0
     one = StateBound(0, None, 1.0, risk=0.05)
     assert one.lower == -math.inf and one.sides == ((1.0, 1.0),)
     assert one.margin == pytest.approx(stats.norm.ppf(0.95), rel=1e-12)

@@ -395,9 +395,12 @@ def test_the_risk_schedule_sets_each_searchs_risk(monkeypatch, plant):
     from tk_casadi.constraints import StateBound
     from tk_casadi.errors import OptionError
 
-    for bad in ((), (0.0,), (0.6,), ("a",)):
+    for bad in ((), (0.0,), (1.2,), ("a",)):
         with pytest.raises(OptionError, match="constraint_risk_schedule"):
             LearnerOptions(constraint_risk_schedule=bad)
+    with pytest.raises(OptionError, match=r"constraint_risk_schedule\[1\] = 0.7 .*on a side"):
+        LearnerOptions(constraints=(StateBound(1, upper=9.0),),
+                       constraint_risk_schedule=(0.5, 0.7))
     seen = []
     real = learner_module.PolicySearch
 
