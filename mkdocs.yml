@@ -57,6 +57,7 @@ nav:
       - "Your own system: Gymnasium and CasADi ODE plants": tutorials/your_own_plant.py
   - Guides:
       - Trapper Keeper transfer: transfer.md
+      - State constraints (chance constraints): constraints.md
       - Export: export.md
       - Developing: developing.md
   - Reference notes:

@@ -21,10 +21,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from tk_casadi.constraints import StateBound
 from tk_casadi.errors import (
     DataError,
     EpisodeWarning,
     NonFiniteStateError,
+    OptionError,
     PhysicsError,
     SearchWarning,
 )
@@ -36,11 +38,11 @@ from tk_casadi.gp import (
     fit_gp,
     fit_sparse_gp,
 )
-from tk_casadi.plant import Plant, episode_success
+from tk_casadi.plant import Plant, PlantEvent, episode_success
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy, fit_to_demonstrations
 from tk_casadi.rollout import DynamicsData, RolloutSpec, augmented_inputs, augmented_moments
 from tk_casadi.search import PolicySearch, SearchOptions
-from tk_casadi.validation import Fields, check_int
+from tk_casadi.validation import Fields, check_int, check_real
 
 __all__ = [
     "EpisodeRecord",
@@ -122,6 +124,20 @@ class LearnerOptions:
         starts from ``N(m0, S0)`` (> 0; 1: the plant's own distribution, as PILCO). Above
         1 the policy is optimised over a wider set of initial states than it will meet;
         the recorded predicted returns are then those of the wider distribution.
+    constraints : tuple of StateBound
+        Chance constraints on the predicted states that every policy search keeps
+        (:class:`tk_casadi.constraints.StateBound`; e.g.
+        ``tk_casadi.constraints.bounds_from_plant(plant)`` for the limits the plant
+        states). Empty (default): the search has bounds on the policy parameters only.
+    constraint_risk_schedule : tuple of float, or None
+        The risk of every constraint at the 1st, 2nd, ... controlled episode (each a valid
+        ``StateBound.risk`` for every bound: up to 0.5 one-sided, 1 two-sided, where the
+        largest makes the constraint one on the predicted mean); the last entry holds for
+        the later ones. None: each bound's own ``risk``. Early models are uncertain, so a
+        tight chance constraint leaves only policies that keep the predicted state's
+        variance small, where the saturating reward's expected value is flat (about 1e-5
+        per step for a pole hanging down): the search has nothing to climb. A looser risk
+        early lets the first episodes explore (see ``docs/constraints.md``).
     """
 
     episodes: int = 5
@@ -138,6 +154,8 @@ class LearnerOptions:
     n_inducing: int = 100
     sparse_gp: SparseGPFitOptions = field(default_factory=SparseGPFitOptions)
     planning_std_scale: float = 1.0
+    constraints: tuple[StateBound, ...] = ()
+    constraint_risk_schedule: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -161,6 +179,26 @@ class LearnerOptions:
         f.integer("n_inducing", minimum=1)
         f.instance("sparse_gp", SparseGPFitOptions)
         f.real("planning_std_scale", above=0.0)
+        f.require(isinstance(self.constraints, (tuple, list))
+                  and all(isinstance(b, StateBound) for b in self.constraints),
+                  f"must be a tuple of StateBound, got {self.constraints!r}",
+                  field="constraints")
+        object.__setattr__(self, "constraints", tuple(self.constraints))
+        if self.constraint_risk_schedule is not None:
+            rs = self.constraint_risk_schedule
+            f.require(isinstance(rs, (tuple, list)) and len(rs) > 0,
+                      f"must be a non-empty tuple of risks, got {rs!r}",
+                      field="constraint_risk_schedule")
+            object.__setattr__(self, "constraint_risk_schedule", tuple(
+                check_real(r, f"LearnerOptions.constraint_risk_schedule[{i}]", above=0.0,
+                           maximum=1.0) for i, r in enumerate(rs)))
+            for i, r in enumerate(self.constraint_risk_schedule):
+                for b in self.constraints:
+                    try:
+                        replace(b, risk=r)
+                    except OptionError as exc:
+                        raise OptionError(f"LearnerOptions.constraint_risk_schedule[{i}] = "
+                                          f"{r} for {b}: {exc}") from None
         f.require(self.max_full_points is None or self.n_inducing <= self.max_full_points,
                   f"= {self.n_inducing} must be <= max_full_points = {self.max_full_points} "
                   "(a sparse GP needs fewer inducing inputs than training points)",
@@ -193,6 +231,8 @@ LATER_OPTIONS = {
     "sparse_gp.gp.hessian": "limited-memory",
     "search.value_with_gradient": True,
     "search.precompute_policy": False,
+    "constraints": (),
+    "constraint_risk_schedule": None,
 }
 
 
@@ -233,6 +273,13 @@ class EpisodeRecord:
         episode ended early (None if it did not), and whatever the plant's optional
         ``episode_log()`` reported (a Gymnasium plant: the environment's own rewards
         ``env_rewards`` per step and their sum ``env_return``)
+    events : tuple of PlantEvent, what the plant recorded during the episode (``plant.events``
+        after it: e.g. each step in which the cart reached its rail); empty for a plant that
+        records none
+    search_feasible : bool, ``SearchResult.feasible``: whether the policy run keeps the
+        search's chance constraints on this episode's model (True without constraints)
+    search_constraint_violation : float, ``SearchResult.constraint_violation`` (NaN without
+        constraints)
     """
 
     episode: int
@@ -260,6 +307,9 @@ class EpisodeRecord:
     search_trace: list[np.ndarray] = field(default_factory=list)
     success: bool | None = None
     plant_log: dict = field(default_factory=dict)
+    events: tuple[PlantEvent, ...] = ()
+    search_feasible: bool = True
+    search_constraint_violation: float = float("nan")
 
     @property
     def plant_failed(self) -> bool:
@@ -406,6 +456,11 @@ def initial_input_distribution(spec: RolloutSpec, m0: np.ndarray, s0: np.ndarray
     ma, sa = augmented_moments(spec, m0, s0)
     mi = list(spec.model_inputs)
     return ma[mi], sa[np.ix_(mi, mi)]
+
+
+def _events(plant: Plant) -> tuple[PlantEvent, ...]:
+    """The events the plant recorded in the episode just run (none if it records none)."""
+    return tuple(getattr(plant, "events", ()) or ())
 
 
 def _real_only(inputs: np.ndarray, targets: np.ndarray, episode: int) -> TrainingData:
@@ -595,7 +650,8 @@ class Learner:
                              reward=float(R.sum()), predicted_return=float("nan"), n_real=0,
                              n_prototypes=0, fit_seconds=0.0, search_seconds=0.0,
                              interaction_seconds=time.perf_counter() - t0, search_status="",
-                             states=X, actions=U, rewards=R, plant_log=plant_log)
+                             states=X, actions=U, rewards=R, plant_log=plant_log,
+                             events=_events(plant))
         else:
             theta = np.asarray(theta0, float).reshape(-1)
             if theta.size != self.policy.n_params:
@@ -607,7 +663,8 @@ class Learner:
                          predicted_return=float("nan"), n_real=0, n_prototypes=0,
                          fit_seconds=0.0, search_seconds=0.0,
                          interaction_seconds=time.perf_counter() - t0, search_status="",
-                         states=X, actions=U, rewards=R, plant_log=plant_log)
+                         states=X, actions=U, rewards=R, plant_log=plant_log,
+                         events=_events(plant))
 
         model = None
         log_hyp = None
@@ -634,8 +691,12 @@ class Learner:
             log_hyp = model.log_hyp
             t_fit = time.perf_counter() - t0
             t0 = time.perf_counter()
+            constraints = o.constraints
+            if o.constraint_risk_schedule is not None:
+                risk = o.constraint_risk_schedule[min(k, len(o.constraint_risk_schedule) - 1)]
+                constraints = tuple(replace(b, risk=risk) for b in constraints)
             search = PolicySearch(DynamicsData.from_model(model), self.policy, spec,
-                                  o.search)
+                                  o.search, constraints=constraints)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SearchWarning)  # status is recorded below
                 res = search.solve(theta, m0, s0, rng)
@@ -658,7 +719,9 @@ class Learner:
                          search_start_returns=res.start_returns,
                          predicted_means=np.array(means).T,
                          predicted_variances=np.array(variances).T, search_trace=res.trace,
-                         plant_log=plant_log)
+                         plant_log=plant_log, events=_events(plant),
+                         search_feasible=res.feasible,
+                         search_constraint_violation=res.constraint_violation)
         return LearningLog(plant_name=plant.name, records=records, policy=self.policy,
                            theta=theta, model=model, spec=self.spec, options=o,
                            plant_params=getattr(plant, "params", None))

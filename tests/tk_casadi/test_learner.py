@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -435,7 +436,8 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     expected = {k: v for k, v in full.items() if k not in LATER_OPTIONS}
     expected["gp"] = {k: v for k, v in full["gp"].items() if k != "hessian"}
     expected["sparse_gp"]["gp"] = dict(expected["gp"])
-    expected["search"] = {k: v for k, v in full["search"].items() if k != "value_with_gradient"}
+    expected["search"] = {k: v for k, v in full["search"].items()
+                          if k not in ("value_with_gradient", "precompute_policy")}
     assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5
@@ -474,3 +476,74 @@ def test_imitate_clones_the_quadcopter_autopilot_into_a_linear_policy():
 
     with pytest.raises(DataError, match="noise"):
         learner.imitate(pilot.action, np.random.default_rng(0), noise=(-0.1,))
+
+
+def test_constraints_reach_every_search_and_the_plants_events_every_record(monkeypatch):
+    """LearnerOptions.constraints are passed to each PolicySearch; each record carries the
+    search's feasibility and the events the plant recorded in that episode."""
+    import tk_casadi.learner as learner_module
+    from tk_casadi.constraints import StateBound
+    from tk_casadi.errors import OptionError
+    from tk_casadi.plant import PlantEvent
+
+    with pytest.raises(OptionError, match="tuple of StateBound"):
+        LearnerOptions(constraints=((0, -1.0, 1.0),))
+    bound = StateBound(0, -2.0, 2.0)
+    seen = []
+    real = learner_module.PolicySearch
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("constraints"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "PolicySearch", spy)
+
+    class Eventful(type(models.load("cartpole_symbolic"))):
+        def _advance(self, x, u):
+            x_next = super()._advance(x, u)
+            if self._steps % 5 == 4:  # the 5th, 10th, ... step of each episode
+                self._limit_reached(0, "a test event")
+            return x_next
+
+    plant = Eventful()
+    plant.state_limits = (models.load("cartpole", track_limit=9.0).state_limits[0],)
+    opts = LearnerOptions(episodes=1, constraints=[bound], **SMALL)
+    assert opts.constraints == (bound,) and opts.identity()["constraints"]
+    log = Learner(plant, opts).run(np.random.default_rng(0))
+    assert seen == [(bound,)]
+    for rec in log.records:
+        assert [e.step for e in rec.events] == [5, 10]
+        assert all(isinstance(e, PlantEvent) and e.kind == "track_limit" for e in rec.events)
+    assert isinstance(log.records[-1].search_feasible, bool)
+    assert np.isfinite(log.records[-1].search_constraint_violation)
+    assert np.isnan(log.records[0].search_constraint_violation)
+
+
+def test_the_risk_schedule_sets_each_searchs_risk(monkeypatch, plant):
+    import tk_casadi.learner as learner_module
+    from tk_casadi.constraints import StateBound
+    from tk_casadi.errors import OptionError
+
+    for bad in ((), (0.0,), (1.2,), ("a",)):
+        with pytest.raises(OptionError, match="constraint_risk_schedule"):
+            LearnerOptions(constraint_risk_schedule=bad)
+    with pytest.raises(OptionError, match=r"constraint_risk_schedule\[1\] = 0.7 .*on a side"):
+        LearnerOptions(constraints=(StateBound(1, upper=9.0),),
+                       constraint_risk_schedule=(0.5, 0.7))
+    seen = []
+    real = learner_module.PolicySearch
+
+    def spy(*args, **kwargs):
+        seen.append([b.risk for b in kwargs["constraints"]])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "PolicySearch", spy)
+    bounds = (StateBound(0, -3.0, 3.0, risk=0.05), StateBound(1, upper=9.0, risk=0.01))
+    opts = LearnerOptions(episodes=3, constraints=bounds, constraint_risk_schedule=(0.5, 0.2),
+                          **dict(SMALL, search=SearchOptions(max_iter=2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        Learner(plant, opts).run(np.random.default_rng(1))
+    assert seen == [[0.5, 0.5], [0.2, 0.2], [0.2, 0.2]]  # the last entry holds
+    assert opts.identity()["constraint_risk_schedule"] == (0.5, 0.2)
+    assert "constraint_risk_schedule" not in LearnerOptions().identity()

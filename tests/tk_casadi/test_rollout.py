@@ -364,17 +364,20 @@ def test_precomputed_policy_weights_give_the_same_return_and_gradient(use_kernel
     spec = cartpole_spec(6, angles)
     m, s = initial_distribution("correlated")
     th = ca.MX.sym("theta", policy.n_params)
-    outs, sizes = [], []
+    outs, sizes, fns = [], [], []
     for pre in (False, True):
         R = build_return_function(data, policy, spec, use_kernel=use_kernel,
                                   precompute_policy=pre)
         J, means, variances = R(th, m, s)
         fn = ca.Function("f", [th], [J, means, variances, ca.gradient(J, th)])
         outs.append([np.array(v) for v in fn(theta)])
+        fns.append(fn)
         sizes.append(R.n_instructions())
     (J0, M0_, V0, g0), (J1, M1, V1, g1) = outs
     assert J1 == J0 and np.array_equal(M1, M0_) and np.array_equal(V1, V0)
-    assert_close(g1, g0, rtol=1e-11)
+    # the gradient: within the rounding floor of the per-step graph's own gradient
+    floor = floor_of(lambda t: np.array(fns[0](t)[3]), theta)[0]
+    assert_within_floor(g1, g0, floor, what="gradient with the weights precomputed")
     assert np.max(np.abs(g0)) > 1e-2
     assert sizes[1] < sizes[0]
     # the linear policy has nothing to precompute: the same graph

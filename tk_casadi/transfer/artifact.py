@@ -49,6 +49,7 @@ from tk_casadi.errors import (
     OptionTypeError,
 )
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
+from tk_casadi.plant import params_identity
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
 from tk_casadi.results import create_temporary, file_sha256, json_sha256, versions
 
@@ -181,7 +182,11 @@ def _dataclass_from_dict(cls, d: dict):
             value = _dataclass_from_dict(nested, value)
         elif isinstance(value, list) and any(
                 k is tuple or typing.get_origin(k) is tuple for k in options):
-            value = tuple(value)
+            # tuple[SomeDataclass, ...] (e.g. LearnerOptions.constraints): rebuild each
+            items = [a for k in options if typing.get_origin(k) is tuple
+                     for a in typing.get_args(k) if dataclasses.is_dataclass(a)]
+            value = tuple(_dataclass_from_dict(items[0], v) if items and isinstance(v, dict)
+                          else v for v in value)
         kwargs[name] = value
     return cls(**kwargs)
 
@@ -213,7 +218,7 @@ def source_from_log(log: LearningLog, seed: int | None = None) -> SourceArtifact
     policy_class, n_basis = _policy_fields(log.policy)
     params = log.plant_params
     if dataclasses.is_dataclass(params):
-        params = dataclasses.asdict(params)
+        params = params_identity(params)
     opts = {} if log.options is None else log.options.identity()
     return SourceArtifact(
         inputs=inputs, targets=targets, episode=episode, episode_rewards=log.rewards,
