@@ -47,7 +47,6 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import models  # noqa: E402
 from studies.cartpole_swingup import (  # noqa: E402
-    HOLD_STEPS,
     build_options,
     learned,
     wilson_interval,
@@ -109,7 +108,8 @@ def run_arm(arm: str, seed: int, cfg: dict, workers: int = 1) -> dict:
                                                                      workers=workers))
 
     def show(rec) -> None:
-        dist = max(plant.distance(x) for x in rec.states[-HOLD_STEPS:])
+        held = plant.success_criterion.hold_states(plant.dt)   # the last second's states
+        dist = max(plant.distance(x) for x in rec.states[-held:])
         print(f"  {arm} seed {seed} episode {rec.episode} ({rec.kind:6s}) reward "
               f"{rec.reward:6.2f} predicted {rec.predicted_return:6.2f} tip {dist:6.3f} m "
               f"rail steps {len(rec.events):2d} max|x| {np.abs(rec.states[:, 0]).max():5.2f} "

@@ -123,8 +123,11 @@ def main(argv: list[str] | None = None) -> int:
         params = {"episode_steps": 10, **params}
         seeds, out = range(1), Path(str(out) + "_quick")
         args.catch_trials = min(args.catch_trials, 2)
+    # the learner's whole options (their identity): a result file made under other
+    # defaults (the search settings changed in issue 22) is not reused
     cfg = {"study": "gymnasium_pendulum", "learn": learn, "params": params,
            "plant_params": dataclasses.asdict(models.load(PLANT, **params).params),
+           "options": cli_learn_options(**learn).identity(),
            "catch_trials": args.catch_trials}
     out.mkdir(parents=True, exist_ok=True)
     results = []
