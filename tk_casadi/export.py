@@ -84,7 +84,14 @@ from tk_casadi.gp import GPModel
 from tk_casadi.learner import LearningLog
 from tk_casadi.plant import Plant, params_identity
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.results import file_sha256, json_sha256, read_json, versions
+from tk_casadi.results import (
+    ManifestErrors,
+    file_sha256,
+    json_sha256,
+    read_json,
+    read_manifest,
+    versions,
+)
 from tk_casadi.rollout import DynamicsData, RolloutSpec, build_step_function
 
 __all__ = [
@@ -1054,38 +1061,11 @@ def _casadi_series(v: str) -> tuple[str, ...]:
 
 
 def _read_manifest(path: Path) -> dict:
-    if not path.is_file():
-        raise ExportMissingError(path, "the export's manifest is missing")
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ExportFormatError(path, f"not a readable JSON manifest ({exc})") from None
-    except RecursionError:
-        raise ExportFormatError(path, "not a manifest: its JSON is nested too deeply to "
-                                      "read") from None
-    if not isinstance(manifest, dict):
-        raise ExportFormatError(path, "the manifest is not a JSON object")
-    if manifest.get("format") != FORMAT:
-        raise ExportFormatError(path, f"format is {manifest.get('format')!r}, expected "
-                                      f"{FORMAT!r}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ExportVersionError(path, f"format_version {manifest.get('format_version')!r} "
-                                       f"is not supported (this tk_casadi reads "
-                                       f"{FORMAT_VERSION})")
-    recorded = manifest.pop("manifest_sha256", None)
-    try:
-        actual = json_sha256(manifest)
-    except RecursionError:
-        raise ExportFormatError(path, "not a manifest: its JSON is nested too deeply to "
-                                      "read") from None
-    if recorded != actual:
-        raise ExportChecksumError(path, "the manifest's content does not match its "
-                                        "manifest_sha256 (edited or damaged)")
-    for key, kind in (("functions", dict), ("plant", dict), ("model", dict),
-                      ("files", dict), ("versions", dict), ("formats", list)):
-        if not isinstance(manifest.get(key), kind):
-            raise ExportFormatError(path, f"the manifest has no {key!r} section")
-    return manifest
+    return read_manifest(path, what="the export", format=FORMAT, format_version=FORMAT_VERSION,
+                         sections={"functions": dict, "plant": dict, "model": dict,
+                                   "files": dict, "versions": dict, "formats": list},
+                         errors=ManifestErrors(ExportMissingError, ExportFormatError,
+                                               ExportVersionError, ExportChecksumError))
 
 
 def _check_signatures(manifest: dict, path: Path) -> PlantInfo:

@@ -32,7 +32,7 @@ import os
 import secrets
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -44,6 +44,7 @@ __all__ = [
     "load_result",
     "move_aside",
     "read_json",
+    "read_manifest",
     "to_jsonable",
     "versions",
     "write_json_atomic",
@@ -116,6 +117,61 @@ def json_sha256(obj: Any) -> str:
     the manifests of source artefacts and exports record of themselves."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
                           ).hexdigest()
+
+
+class ManifestErrors(NamedTuple):
+    """The :class:`~tk_casadi.errors.FileError` subclasses :func:`read_manifest` raises for
+    one kind of folder (a source artefact's, an export's)."""
+
+    missing: type
+    format: type
+    version: type
+    checksum: type
+
+
+def read_manifest(path: Path, *, what: str, format: str, format_version: int,
+                  sections: Mapping[str, type], errors: ManifestErrors) -> dict:
+    """A folder's ``manifest.json``, checked: readable JSON object, the ``format`` and
+    ``format_version`` expected, its ``manifest_sha256`` equal to the SHA-256 of the rest
+    (:func:`json_sha256`), and each of ``sections`` there with its type. Returns the
+    manifest without ``manifest_sha256``.
+
+    The one reader of the source artefacts' and the exports' manifests; ``what`` names the
+    folder in the missing-file message ("the source artefact", "the export").
+
+    Raises
+    ------
+    errors.missing, errors.format, errors.version, errors.checksum
+        Each with the path and one line saying what is wrong.
+    """
+    if not path.is_file():
+        raise errors.missing(path, f"{what}'s manifest is missing")
+    too_deep = "not a manifest: its JSON is nested too deeply to read"
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise errors.format(path, f"not a readable JSON manifest ({exc})") from None
+    except RecursionError:
+        raise errors.format(path, too_deep) from None
+    if not isinstance(manifest, dict):
+        raise errors.format(path, "the manifest is not a JSON object")
+    if manifest.get("format") != format:
+        raise errors.format(path, f"format is {manifest.get('format')!r}, expected {format!r}")
+    if manifest.get("format_version") != format_version:
+        raise errors.version(path, f"format_version {manifest.get('format_version')!r} is "
+                                   f"not supported (this tk_casadi reads {format_version})")
+    recorded = manifest.pop("manifest_sha256", None)
+    try:
+        actual = json_sha256(manifest)
+    except RecursionError:
+        raise errors.format(path, too_deep) from None
+    if recorded != actual:
+        raise errors.checksum(path, "the manifest's content does not match its "
+                                    "manifest_sha256 (edited or damaged)")
+    for key, kind in sections.items():
+        if not isinstance(manifest.get(key), kind):
+            raise errors.format(path, f"the manifest has no {key!r} section")
+    return manifest
 
 
 def config_hash(config: Mapping) -> str:

@@ -51,7 +51,14 @@ from tk_casadi.errors import (
 from tk_casadi.learner import LearnerOptions, LearningLog, transitions
 from tk_casadi.plant import params_identity
 from tk_casadi.policy import LinearPolicy, Policy, RBFPolicy
-from tk_casadi.results import create_temporary, file_sha256, json_sha256, versions
+from tk_casadi.results import (
+    ManifestErrors,
+    create_temporary,
+    file_sha256,
+    json_sha256,
+    read_manifest,
+    versions,
+)
 
 __all__ = [
     "ArtifactChecksumError",
@@ -310,36 +317,12 @@ def save_source(log: LearningLog | SourceArtifact, directory, seed: int | None =
 
 # ------------------------------------------------------------------------------- read
 def _read_manifest(path: Path) -> dict:
-    if not path.is_file():
-        raise ArtifactMissingError(path, "the source artefact's manifest is missing")
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactFormatError(path, f"not a readable JSON manifest ({exc})") from None
-    except RecursionError:
-        raise ArtifactFormatError(path, "not a manifest: its JSON is nested too deeply to "
-                                        "read") from None
-    if not isinstance(manifest, dict):
-        raise ArtifactFormatError(path, "the manifest is not a JSON object")
-    if manifest.get("format") != FORMAT:
-        raise ArtifactFormatError(path, f"format is {manifest.get('format')!r}, "
-                                        f"expected {FORMAT!r}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ArtifactFormatError(path, f"format_version {manifest.get('format_version')!r} "
-                                        f"is not supported (expected {FORMAT_VERSION})")
-    recorded = manifest.pop("manifest_sha256", None)
-    try:
-        actual = json_sha256(manifest)
-    except RecursionError:
-        raise ArtifactFormatError(path, "not a manifest: its JSON is nested too deeply to "
-                                        "read") from None
-    if recorded != actual:
-        raise ArtifactChecksumError(path, "the manifest's content does not match its "
-                                          "manifest_sha256 (edited or damaged)")
-    for key in ("plant", "policy", "transitions", "files"):
-        if not isinstance(manifest.get(key), dict):
-            raise ArtifactFormatError(path, f"the manifest has no {key!r} section")
-    return manifest
+    return read_manifest(path, what="the source artefact", format=FORMAT,
+                         format_version=FORMAT_VERSION,
+                         sections={"plant": dict, "policy": dict, "transitions": dict,
+                                   "files": dict},
+                         errors=ManifestErrors(ArtifactMissingError, ArtifactFormatError,
+                                               ArtifactFormatError, ArtifactChecksumError))
 
 
 def _read_npz(path: Path, expected_sha: str | None, keys: tuple[str, ...]) -> dict:
