@@ -130,6 +130,9 @@ class SpaceError(TkCasadiError, ValueError):
 class UnknownPlantError(TkCasadiError, KeyError):
     """No plant is registered under that name."""
 
+    def __str__(self) -> str:  # the message as written: KeyError's str() quotes it
+        return str(self.args[0]) if len(self.args) == 1 else super().__str__()
+
 
 class FileError(DataError):
     """A file cannot be used.

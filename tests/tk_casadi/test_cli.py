@@ -67,6 +67,14 @@ def test_learn_rejects_unknown_parameter(capsys):
     assert "unknown parameter" in capsys.readouterr().err
 
 
+def test_an_unknown_plant_is_one_unquoted_line(capsys):
+    """UnknownPlantError is a KeyError, whose str() would wrap the message in quotes."""
+    code = main(["learn", "--plant", "gymnasium:CartPole-v1", "--episodes", "0"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1
+    assert err.startswith("tk-casadi: error: no plant named 'gymnasium:CartPole-v1';"), err
+
+
 # ----------------------------------------------------------------- issue 8, items 6, 8, 9
 def _strict(path):
     """Parse a JSON file, refusing NaN/Infinity literals (as strict parsers do)."""
