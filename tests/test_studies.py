@@ -372,3 +372,55 @@ def test_constrained_swingup_quick_runs_both_arms_and_resumes(tmp_path):
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600,
                            cwd=ROOT)
     assert again.returncode == 0 and again.stdout.count("done earlier") == 2
+
+
+def test_gymnasium_mountain_car_trial_quick_runs_and_resumes(tmp_path):
+    pytest.importorskip("gymnasium")
+    out = tmp_path / "car"
+    cmd = [sys.executable, str(ROOT / "studies" / "gymnasium_mountain_car.py"), "--quick",
+           "--out", str(out)]
+    env = dict(os.environ, MPLBACKEND="Agg", MUJOCO_GL="disable",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    first = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert first.returncode == 0, first.stderr[-3000:]
+    rec = json.loads((Path(str(out) + "_quick") / "seed_0.json").read_text())
+    assert len(rec["rewards"]) == 3 and len(rec["max_x"]) == 3
+    assert rec["reached_per_episode"] == [x >= 0.45 for x in rec["max_x"]]
+    assert "reached the flag in the last episode: " in first.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "done earlier" in again.stdout
+
+
+def _settings_check_folders(tmp_path, first_old: float):
+    """A study folder with one valid x2 run file and a bench_run file of the same seed."""
+    from tk_casadi.results import config_hash
+
+    new = tmp_path / "new" / "runs" / "x2"
+    new.mkdir(parents=True)
+    config = {"target": "x2", "algorithm": "pilco", "seed": 0}
+    rewards = [0.5, 10.0, 20.0]
+    (new / "pilco_seed0.json").write_text(json.dumps(
+        {"config": config, "config_hash": config_hash(config), "algorithm": "pilco",
+         "seed": 0, "rewards": rewards}))
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "pilco_seed0.json").write_text(json.dumps(
+        {"settings": "before", "runs": [{"algorithm": "pilco", "seed": 0,
+                                         "rewards": [first_old, 5.0, 6.0]}]}))
+    return tmp_path / "new", old
+
+
+def test_search_settings_check_pairs_runs_by_their_first_episode(tmp_path):
+    """The check pairs a seed's old and new runs only when their first episode (which no
+    search touches) is the same; otherwise it says so and fails."""
+    from studies.search_settings_check import main
+
+    new, old = _settings_check_folders(tmp_path / "a", first_old=0.5)
+    assert main(["--new", str(new), "--old", str(old)]) == 0
+    new, old = _settings_check_folders(tmp_path / "b", first_old=0.25)
+    assert main(["--new", str(new), "--old", str(old)]) == 1
+    bad = json.loads((new / "runs" / "x2" / "pilco_seed0.json").read_text())
+    bad["config"]["seed"] = 1   # edited after it was written
+    (new / "runs" / "x2" / "pilco_seed0.json").write_text(json.dumps(bad))
+    with pytest.raises(SystemExit, match="does not match its hash"):
+        main(["--new", str(new), "--old", str(old)])
