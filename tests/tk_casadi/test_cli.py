@@ -241,7 +241,7 @@ def test_parse_constraint_reads_names_indices_open_sides_and_risks():
     for text, message in [("x:1", "STATE:LOWER:UPPER"), ("y:0:1", "unknown state 'y'"),
                           ("x9:0:1", "unknown state"), ("x:a:1", "LOWER must be a number"),
                           ("x:1:0", "lower must be below upper"), ("x::", "finite"),
-                          ("x:0:1:0.9", "risk")]:
+                          ("x:0:1:1.5", "risk must be"), ("x:0::0.9", "above 0.5 on a side")]:
         with pytest.raises(OptionError, match=message):
             parse_constraint(text, names)
 
