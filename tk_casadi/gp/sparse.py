@@ -27,12 +27,12 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import casadi as ca
 import numpy as np
 
 from tk_casadi.errors import DataError, FitWarning, NotPositiveDefiniteError
+from tk_casadi.gp.base import KernelExpansionGP, readonly
 from tk_casadi.gp.fit import (
     GPFitOptions,
     fit_gp,
@@ -49,12 +49,10 @@ from tk_casadi.gp.fitc import (
     fitc_value,
     sparse_posterior,
 )
-from tk_casadi.gp.kernel import se_ard
 from tk_casadi.gp.model import FitReport
-from tk_casadi.gp.moment_matching import gp_moments_graph
 from tk_casadi.gp.posterior import check_training_data
-from tk_casadi.symbolic import ValueGradientCallback, as_covariance, is_symbolic, symbolic_type
-from tk_casadi.validation import Fields, check_finite
+from tk_casadi.symbolic import ValueGradientCallback
+from tk_casadi.validation import Fields
 
 __all__ = ["SparseFitReport", "SparseGPFitOptions", "SparseGPModel", "fit_sparse_gp",
            "kmeans_inducing"]
@@ -141,14 +139,8 @@ class SparseFitReport:
 
 
 # -------------------------------------------------------------------------- model
-def _readonly(A: np.ndarray) -> np.ndarray:
-    A = np.array(A, dtype=float, copy=True)
-    A.setflags(write=False)
-    return A
-
-
 @dataclass(frozen=True, eq=False)
-class SparseGPModel:
+class SparseGPModel(KernelExpansionGP):
     """E independent SE-ARD GPs under FITC, with shared inducing inputs (PILCO ``gp1``).
 
     Immutable, like :class:`~tk_casadi.gp.GPModel`: the arrays are read-only copies and
@@ -184,6 +176,10 @@ class SparseGPModel:
     fit_report: SparseFitReport | None = None
     posterior: SparsePosterior = field(init=False, repr=False)
 
+    _PREDICT_NAME = "sparse_gp_predict"
+    _MOMENTS_NAME = "sparse_gp_moments"
+    _SINGLE_INPUT_BY_FUNCTION = False
+
     def __post_init__(self) -> None:
         X, Y, H = check_training_data(self.inputs, self.targets, self.log_hyp)
         if H is None:
@@ -193,7 +189,7 @@ class SparseGPModel:
         if not (np.isfinite(ridge) and ridge > 0.0):
             raise DataError(f"ridge must be a finite number > 0, got {self.ridge!r}")
         for name, A in (("inputs", X), ("targets", Y), ("log_hyp", H), ("inducing", Z)):
-            object.__setattr__(self, name, _readonly(A))
+            object.__setattr__(self, name, readonly(A))
         object.__setattr__(self, "ridge", ridge)
         post = sparse_posterior(X, Y, H, Z, ridge)
         for name in ("beta", "iK", "chol_mm", "chol_q", "lam", "jitter", "lml"):
@@ -221,24 +217,14 @@ class SparseGPModel:
 
     # -------------------------------------------------------------- sizes and fit info
     @property
-    def n_points(self) -> int:
-        """Number of training points n."""
-        return int(self.inputs.shape[0])
+    def centres(self) -> np.ndarray:
+        """The inducing inputs: FITC's prediction is a kernel expansion over them."""
+        return self.inducing
 
     @property
     def n_inducing(self) -> int:
         """Number of inducing inputs M."""
         return int(self.inducing.shape[0])
-
-    @property
-    def input_dim(self) -> int:
-        """Input dimension D."""
-        return int(self.inputs.shape[1])
-
-    @property
-    def output_dim(self) -> int:
-        """Number of outputs E."""
-        return int(self.targets.shape[1])
 
     @property
     def fit_status(self) -> tuple[str, ...]:
@@ -247,65 +233,10 @@ class SparseGPModel:
             return ("not fitted",) * self.output_dim
         return (self.fit_report.status,) * self.output_dim
 
-    @property
-    def signal_to_noise(self) -> np.ndarray:
-        """(E,) signal-to-noise ratios ``alpha_a / sigma_a``."""
-        D = self.input_dim
-        return np.exp(self.log_hyp[D] - self.log_hyp[D + 1])
-
     def log_marginal_likelihood(self, total: bool = False):
         """FITC log marginal likelihood of the training targets, per output (E,) or summed."""
         per = np.array(self.posterior.lml)
         return float(per.sum()) if total else per
-
-    # ---------------------------------------------------------------------- prediction
-    @cached_property
-    def predict_function(self) -> ca.Function:
-        """``casadi.Function`` ``(x[D]) -> (mean[E], var[E])`` at a deterministic input.
-
-        ``mean = k(Z, x)^T beta``, ``var = alpha^2 - k(Z, x)^T iK k(Z, x)`` (the latent
-        FITC variance, no noise). Built once per model; callable with numbers, SX or MX.
-        """
-        D, E = self.input_dim, self.output_dim
-        x = ca.MX.sym("x", D)
-        Zc = ca.DM(self.inducing)
-        means, variances = [], []
-        for a in range(E):
-            h = self.log_hyp[:, a]
-            k = se_ard(Zc, x.T, h)  # (M, 1)
-            means.append(ca.dot(ca.DM(self.posterior.beta[:, a]), k))
-            variances.append(np.exp(2.0 * h[D]) - ca.bilin(ca.DM(self.posterior.iK[a]), k, k))
-        return ca.Function("sparse_gp_predict", [x],
-                           [ca.vertcat(*means), ca.vertcat(*variances)], ["x"],
-                           ["mean", "var"])
-
-    def predict(self, x, include_noise: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Numeric prediction at one input (D,) or a batch (N, D).
-
-        Parameters
-        ----------
-        x : (D,) or (N, D) array_like
-        include_noise : bool, add the noise variance ``sigma_a^2``
-
-        Returns
-        -------
-        mean, var : (E,) each for one input, (N, E) each for a batch.
-        """
-        D, E = self.input_dim, self.output_dim
-        xa = np.asarray(x, dtype=float)
-        if xa.ndim not in (1, 2) or xa.shape[-1] != D:
-            raise DataError(f"x must have shape ({D},) or (N, {D}), got {xa.shape}")
-        check_finite("x", xa)
-        xb = xa[None, :] if xa.ndim == 1 else xa
-        mean = np.empty((xb.shape[0], E))
-        var = np.empty((xb.shape[0], E))
-        for a in range(E):
-            Ks = se_ard(xb, self.inducing, self.log_hyp[:, a])
-            mean[:, a] = Ks @ self.posterior.beta[:, a]
-            var[:, a] = np.exp(2.0 * self.log_hyp[D, a]) - ((Ks @ self.posterior.iK[a]) * Ks).sum(1)
-        if include_noise:
-            var = var + np.exp(2.0 * self.log_hyp[D + 1])
-        return (mean[0], var[0]) if xa.ndim == 1 else (mean, var)
 
     def moments_function(self) -> ca.Function:
         """``casadi.Function`` ``(m[D], s[D, D]) -> (M[E], S[E, E], V[D, E])``, cached.
@@ -313,21 +244,7 @@ class SparseGPModel:
         PILCO ``gp1``: :func:`~tk_casadi.gp.moment_matching.gp_moments_graph` with the
         inducing inputs, the FITC weights and ``K_mm^-1 - Q^-1`` as constants.
         """
-        cache = self._moment_fns
-        if "gp1" not in cache:
-            D = self.input_dim
-            m = ca.MX.sym("m", D)
-            s = ca.MX.sym("s", D, D)
-            M, S, V = self._moments_graph(m, s)
-            cache["gp1"] = ca.Function("sparse_gp_moments", [m, s], [M, S, V], ["m", "s"],
-                                       ["M", "S", "V"])
-        return cache["gp1"]
-
-    def _moments_graph(self, m, s):
-        post = self.posterior
-        iK = [ca.DM(post.iK[a]) for a in range(self.output_dim)]
-        return gp_moments_graph(ca.DM(self.inducing), ca.DM(post.beta), iK,
-                                ca.DM(self.log_hyp), m, s, True)
+        return self._moments_function(True)
 
     def moments(self, m, s):
         """Predictive moments at ``x ~ N(m, s)``, with model uncertainty (PILCO ``gp1``).
@@ -341,26 +258,7 @@ class SparseGPModel:
         M : (E,), S : (E, E) (no noise), V : (D, E) ``inv(s) cov[x, f]``
             NumPy arrays for numeric arguments; CasADi expressions otherwise.
         """
-        D = self.input_dim
-        kind = symbolic_type(m, s)
-        if kind is not None:
-            mm = ca.reshape(m, D, 1) if is_symbolic(m) else ca.DM(_num("m", m, (D,)))
-            ss = as_covariance("s", s, D)
-            if kind is ca.MX:
-                return tuple(self.moments_function()(mm, ss))
-            return self._moments_graph(mm, ss)
-        M, S, V = self.moments_function()(_num("m", m, (D,)),
-                                          np.array(as_covariance("s", s, D)))
-        return np.array(M).reshape(-1), np.array(S), np.array(V)
-
-
-def _num(name: str, v, shape: tuple[int, ...]) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.size != int(np.prod(shape)):
-        raise DataError(f"{name} must have shape {shape}, got {a.shape}")
-    a = a.reshape(shape)
-    check_finite(name, a)
-    return a
+        return self._moments(m, s, True)
 
 
 # ------------------------------------------------------------------- initialisation
