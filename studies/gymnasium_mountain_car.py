@@ -40,11 +40,14 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 from models.gymnasium import GymnasiumPlant  # noqa: E402
-from studies.gymnasium_pendulum import cli_learn_options, wilson_interval  # noqa: E402
+from studies.gymnasium_pendulum import (  # noqa: E402
+    cli_learn_options,
+    run_seeds,
+    wilson_interval,
+)
 from tk_casadi.cli.common import limit_blas_threads  # noqa: E402
 from tk_casadi.errors import InitialStateWarning  # noqa: E402
 from tk_casadi.learner import Learner  # noqa: E402
-from tk_casadi.results import load_result, write_result  # noqa: E402
 
 ENV = "MountainCarContinuous-v0"
 GOAL = 0.45
@@ -106,17 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = {"study": "gymnasium_mountain_car", "env": ENV, "plant_args": PLANT_ARGS,
            "episode_steps": steps, "learn": learn,
            "options": cli_learn_options(**learn).identity()}
-    out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for seed in seeds:
-        path = out / f"seed_{seed}.json"
-        rec = load_result(path, {**cfg, "seed": seed})
-        if rec is None:
-            rec = run_seed(seed, cfg)
-            write_result(path, rec, {**cfg, "seed": seed})
-        else:
-            print(f"seed {seed}: done earlier ({path})")
-        results.append(rec)
+    results = run_seeds(out, cfg, seeds, run_seed)
     print("| seed | reward per episode | Gymnasium return per episode | largest x per episode "
           "| reached the flag |")
     print("| --- | --- | --- | --- | --- |")

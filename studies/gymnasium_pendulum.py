@@ -99,6 +99,23 @@ def run_seed(seed: int, cfg: dict) -> dict:
             "caught": int(sum(catches)), "wall_seconds": time.perf_counter() - t0}
 
 
+def run_seeds(out: Path, cfg: dict, seeds, run) -> list[dict]:
+    """``run(seed, cfg)`` for each seed, its result written to ``<out>/seed_<k>.json`` with
+    the configuration; a file whose configuration is this one is reused instead."""
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for seed in seeds:
+        path = out / f"seed_{seed}.json"
+        rec = load_result(path, {**cfg, "seed": seed})
+        if rec is None:
+            rec = run(seed, cfg)
+            write_result(path, rec, {**cfg, "seed": seed})
+        else:
+            print(f"seed {seed}: done earlier ({path})")
+        results.append(rec)
+    return results
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10, help="seeds 0 .. N-1")
@@ -129,17 +146,7 @@ def main(argv: list[str] | None = None) -> int:
            "plant_params": dataclasses.asdict(models.load(PLANT, **params).params),
            "options": cli_learn_options(**learn).identity(),
            "catch_trials": args.catch_trials}
-    out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for seed in seeds:
-        path = out / f"seed_{seed}.json"
-        rec = load_result(path, {**cfg, "seed": seed})
-        if rec is None:
-            rec = run_seed(seed, cfg)
-            write_result(path, rec, {**cfg, "seed": seed})
-        else:
-            print(f"seed {seed}: done earlier ({path})")
-        results.append(rec)
+    results = run_seeds(out, cfg, seeds, run_seed)
     print("| seed | reward per episode | Gymnasium return per episode | learned per episode "
           "| final policy learned from | search status |")
     print("| --- | --- | --- | --- | --- | --- |")

@@ -260,23 +260,14 @@ class _Solve:
     phase_one_iterations: int = 0
 
 
-class _BestIterate(ca.Callback):
-    """IPOPT iteration callback that remembers the iterate with the lowest objective."""
+class _IterationCallback(ca.Callback):
+    """What IPOPT's iteration callbacks share: the inputs are ``nlpsol``'s outputs at the
+    iterate (``nx`` variables, ``ng`` constraint rows, ``np_`` parameters), the output a
+    flag, nonzero to stop the solve."""
 
-    def __init__(self, nx: int, ng: int, np_: int, stall_iterations: int = 0,
-                 stall_tolerance: float = 0.0) -> None:
-        ca.Callback.__init__(self)
-        self.nx, self.ng, self.np_ = nx, ng, np_
-        self.stall_iterations, self.stall_tolerance = stall_iterations, stall_tolerance
-        self.reset()
-        self.construct("best_iterate", {})
-
-    def reset(self) -> None:
-        self.best_f = np.inf
-        self.best_x: np.ndarray | None = None
-        self.trace: list[float] = []
-        self.best_so_far: list[float] = []  # lowest objective up to each iterate
-        self.stalled = False
+    nx: int
+    ng: int
+    np_: int
 
     def get_n_in(self):
         return ca.nlpsol_n_out()
@@ -296,6 +287,25 @@ class _BestIterate(ca.Callback):
                 "lam_p": self.np_}[n]
         return ca.Sparsity.dense(size, 1)
 
+
+class _BestIterate(_IterationCallback):
+    """IPOPT iteration callback that remembers the iterate with the lowest objective."""
+
+    def __init__(self, nx: int, ng: int, np_: int, stall_iterations: int = 0,
+                 stall_tolerance: float = 0.0) -> None:
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.np_ = nx, ng, np_
+        self.stall_iterations, self.stall_tolerance = stall_iterations, stall_tolerance
+        self.reset()
+        self.construct("best_iterate", {})
+
+    def reset(self) -> None:
+        self.best_f = np.inf
+        self.best_x: np.ndarray | None = None
+        self.trace: list[float] = []
+        self.best_so_far: list[float] = []  # lowest objective up to each iterate
+        self.stalled = False
+
     def eval(self, arg):
         f = float(arg[1])
         self.trace.append(f)
@@ -311,37 +321,19 @@ class _BestIterate(ca.Callback):
         return [0]
 
 
-class _PhaseOneStop(ca.Callback):
+class _PhaseOneStop(_IterationCallback):
     """Iteration callback of the phase one: remembers the least violating iterate and stops
     IPOPT once the largest constraint row is ``margin`` inside its bound."""
 
     def __init__(self, nx: int, np_: int, margin: float) -> None:
         ca.Callback.__init__(self)
-        self.nx, self.np_, self.margin = nx, np_, margin
+        self.nx, self.ng, self.np_, self.margin = nx, 0, np_, margin
         self.reset()
         self.construct("phase_one_stop", {})
 
     def reset(self) -> None:
         self.best_f = np.inf
         self.best_x: np.ndarray | None = None
-
-    def get_n_in(self):
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self):
-        return 1
-
-    def get_name_in(self, i):
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i):
-        return "ret"
-
-    def get_sparsity_in(self, i):
-        n = ca.nlpsol_out(i)
-        size = {"f": 1, "x": self.nx, "lam_x": self.nx, "g": 0, "lam_g": 0,
-                "lam_p": self.np_}[n]
-        return ca.Sparsity.dense(size, 1)
 
     def eval(self, arg):
         f = float(arg[1])
