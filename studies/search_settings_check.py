@@ -37,6 +37,7 @@ from tk_casadi.study.report import (
     ALPHA,
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
+    MIN_PAIRED_SEEDS,
     PairedDifference,
 )
 
@@ -110,10 +111,13 @@ def main(argv: list[str] | None = None) -> int:
         for label, R in (("old", R_old), ("new", R_new)):
             m, lo, hi = mean_interval(R)
             print(f"mean R {label}: {m:.1f} [95 % CI {lo:.1f}, {hi:.1f}]")
-        m_old, lo_old, _ = mean_interval(R_old)
+        _, lo_old, _ = mean_interval(R_old)
         print(f"paired new − old: {PairedDifference.of('R', R_new, R_old).text()}")
-        verdict = "within or above" if np.mean(R_new) >= lo_old else "BELOW"
-        print(f"the new mean R is {verdict} the old settings' interval")
+        if len(seeds) < MIN_PAIRED_SEEDS:
+            print(f"no verdict: {len(seeds)} paired seed(s), {MIN_PAIRED_SEEDS} needed")
+        else:
+            verdict = "within or above" if np.mean(R_new) >= lo_old else "BELOW"
+            print(f"the new mean R is {verdict} the old settings' interval")
     if status:
         print("FAILED: a seed's first episode differs between the halves: not paired")
     return status

@@ -410,13 +410,14 @@ def _settings_check_folders(tmp_path, first_old: float):
     return tmp_path / "new", old
 
 
-def test_search_settings_check_pairs_runs_by_their_first_episode(tmp_path):
+def test_search_settings_check_pairs_runs_by_their_first_episode(tmp_path, capsys):
     """The check pairs a seed's old and new runs only when their first episode (which no
     search touches) is the same; otherwise it says so and fails."""
     from studies.search_settings_check import main
 
     new, old = _settings_check_folders(tmp_path / "a", first_old=0.5)
     assert main(["--new", str(new), "--old", str(old)]) == 0
+    assert "no verdict: 1 paired seed(s), 5 needed" in capsys.readouterr().out
     new, old = _settings_check_folders(tmp_path / "b", first_old=0.25)
     assert main(["--new", str(new), "--old", str(old)]) == 1
     bad = json.loads((new / "runs" / "x2" / "pilco_seed0.json").read_text())
