@@ -26,7 +26,13 @@ import abc
 import casadi as ca
 import numpy as np
 
-from tk_casadi.errors import NonFiniteStateError, PhysicsError, PlantInputError
+from tk_casadi.errors import (
+    NonFiniteStateError,
+    OptionError,
+    OptionTypeError,
+    PhysicsError,
+    PlantInputError,
+)
 from tk_casadi.plant import (
     PlantEvent,
     SaturatingReward,
@@ -277,6 +283,25 @@ def distance_reward(weights, angle_indices: tuple[int, ...], width: float) -> Sa
             row[c] = w[i]
             rows.append(row)
     return SaturatingReward(np.array(rows), width)
+
+
+def resolve_reward(owner: str, reward, weights, width: float,
+                   angle_indices: tuple[int, ...], state_dim: int) -> SaturatingReward:
+    """A user plant's reward: ``reward`` if given (checked to be a
+    :class:`SaturatingReward` whose ``C`` fits the augmented state), else
+    :func:`distance_reward` of ``weights`` ((D,), already checked; None: all ones) and
+    ``width``. ``owner`` names the plant in the errors."""
+    if reward is None:
+        w = np.ones(state_dim) if weights is None else weights
+        reward = distance_reward(w, angle_indices, width)
+    elif not isinstance(reward, SaturatingReward):
+        raise OptionTypeError(f"{owner}: reward must be a SaturatingReward, got "
+                              f"{type(reward).__name__}")
+    columns = state_dim + 2 * len(angle_indices)
+    if reward.C.shape[1] != columns:
+        raise OptionError(f"{owner}: reward.C has {reward.C.shape[1]} columns; the "
+                          f"augmented state has {columns}")
+    return reward
 
 
 def rk4_step(f: ca.Function, x, u, h: float, substeps: int = 1):

@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.base import Plant, distance_reward
+from models.base import Plant, resolve_reward
 from tk_casadi.errors import (
     EpisodeEndError,
     InitialStateWarning,
@@ -233,17 +233,10 @@ class GymnasiumPlant(Plant):
             raise OptionError(f"{self.name}: angle_indices {self.angle_indices} must be "
                               f"distinct state indices below {D}")
         self.target = self._vector("target", target, D)
-        if reward is None:
-            w = np.ones(D) if reward_weights is None else self._vector(
-                "reward_weights", reward_weights, D)
-            reward = distance_reward(w, self.angle_indices, reward_width)
-        elif not isinstance(reward, SaturatingReward):
-            raise OptionTypeError(f"{self.name}: reward must be a SaturatingReward, got "
-                                  f"{type(reward).__name__}")
-        if reward.C.shape[1] != D + 2 * len(self.angle_indices):
-            raise OptionError(f"{self.name}: reward.C has {reward.C.shape[1]} columns; the "
-                              f"augmented state has {D + 2 * len(self.angle_indices)}")
-        self.reward_spec = reward
+        w = None if reward is not None or reward_weights is None else self._vector(
+            "reward_weights", reward_weights, D)
+        self.reward_spec = resolve_reward(self.name, reward, w, reward_width,
+                                          self.angle_indices, D)
 
         if (initial_mean is None) != (initial_cov is None):
             raise OptionError(f"{self.name}: give initial_mean and initial_cov together "

@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from models.base import SymbolicPlant, distance_reward, rk4_step
+from models.base import SymbolicPlant, resolve_reward, rk4_step
 from tk_casadi.errors import OptionError, OptionTypeError
 from tk_casadi.plant import SaturatingReward
 from tk_casadi.validation import Fields, check_covariance, check_finite
@@ -204,17 +204,10 @@ class ODEPlant(SymbolicPlant):
             raise OptionError(f"ODEPlant.initial_cov must be ({D}, {D}), got {cov.shape}")
         self.initial_cov = check_covariance("ODEPlant.initial_cov", cov, dim=D)
         self.target = _vector("target", target, D)
-        if reward is None:
-            w = np.ones(D) if reward_weights is None else _vector("reward_weights",
-                                                                  reward_weights, D)
-            reward = distance_reward(w, self.angle_indices, reward_width)
-        elif not isinstance(reward, SaturatingReward):
-            raise OptionTypeError(f"ODEPlant: reward must be a SaturatingReward, got "
-                                  f"{type(reward).__name__}")
-        if reward.C.shape[1] != D + 2 * len(self.angle_indices):
-            raise OptionError(f"ODEPlant: reward.C has {reward.C.shape[1]} columns; the "
-                              f"augmented state has {D + 2 * len(self.angle_indices)}")
-        self.reward_spec = reward
+        w = None if reward is not None or reward_weights is None else _vector(
+            "reward_weights", reward_weights, D)
+        self.reward_spec = resolve_reward("ODEPlant", reward, w, reward_width,
+                                          self.angle_indices, D)
         value = np.asarray(self._f(self.initial_mean, (self.action_low + self.action_high) / 2))
         if not np.all(np.isfinite(value)):
             raise OptionError(f"ODEPlant: f({self.initial_mean}, mid-range action) is not "
