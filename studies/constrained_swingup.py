@@ -74,7 +74,9 @@ def learner_options(cfg: dict, arm: str, plant):
         bounds = bounds_from_plant(plant, risk=cfg["risk"], kappa=cfg["kappa"],
                                    smoothing=cfg["smoothing"])
         schedule = tuple(cfg["risk_schedule"]) or None
-        opts = dataclasses.replace(opts, constraints=bounds, constraint_risk_schedule=schedule)
+        opts = dataclasses.replace(
+            opts, constraints=bounds, constraint_risk_schedule=schedule,
+            search=dataclasses.replace(opts.search, infeasible_start=cfg["infeasible_start"]))
     return opts
 
 
@@ -141,7 +143,7 @@ def run_arm(arm: str, seed: int, cfg: dict, workers: int = 1) -> dict:
 
 
 #: settings only the constrained arm uses (left out of the unconstrained arm's configuration)
-CONSTRAINT_SETTINGS = ("risk", "kappa", "smoothing", "risk_schedule")
+CONSTRAINT_SETTINGS = ("risk", "kappa", "smoothing", "risk_schedule", "infeasible_start")
 
 
 def run_config(cfg: dict, arm: str, seed: int) -> dict:
@@ -272,7 +274,8 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "ipopt": {}, "planning_std_scale": args.planning_std_scale,
             "track_limit": args.track_limit, "risk": args.risk, "kappa": args.kappa,
             "smoothing": args.smoothing, "eval_trials": args.eval_trials,
-            "risk_schedule": _risks(args.risk_schedule, args.risk)}
+            "risk_schedule": _risks(args.risk_schedule, args.risk),
+            "infeasible_start": args.infeasible_start}
 
 
 def _risks(text: str, final: float) -> list[float]:
@@ -299,6 +302,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="risks of the first controlled episodes, before --risk holds "
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
+    ap.add_argument("--infeasible-start", default="ipopt_first",
+                    choices=("ipopt_first", "phase_one"),
+                    help="a search from a start that breaks the constraint: IPOPT first and "
+                         "the phase one only if it finds no feasible point (default), or "
+                         "the phase one always (SearchOptions.infeasible_start)")
     ap.add_argument("--smoothing", type=float, default=0.25,
                     help="width of the constraint's smooth maximum, in standard deviations")
     ap.add_argument("--episodes", type=int, default=6,

@@ -209,7 +209,9 @@ class LearnerOptions:
 
         ``dataclasses.asdict``, except that options added after result files existed
         (:data:`LATER_OPTIONS`) are left out while at their default: a file written
-        before an option existed stays valid for runs that do not use it.
+        before an option existed stays valid for runs that do not use it; and, without
+        constraints, the search options that act on constraints only
+        (:data:`CONSTRAINT_ONLY_SEARCH_OPTIONS`).
         """
         d = dataclasses.asdict(self)
         for path, default in LATER_OPTIONS.items():
@@ -219,6 +221,11 @@ class LearnerOptions:
                 node = node[key]
             if node.get(name) == default:
                 del node[name]
+        if not self.constraints:
+            # options that act on constraints only: a run without any is the same run
+            # whatever they say (and files written before they existed stay valid)
+            for name in CONSTRAINT_ONLY_SEARCH_OPTIONS:
+                d["search"].pop(name, None)
         return d
 
 
@@ -234,6 +241,10 @@ LATER_OPTIONS = {
     "constraints": (),
     "constraint_risk_schedule": None,
 }
+
+#: ``SearchOptions`` fields that act only on a constrained search; left out of
+#: :meth:`LearnerOptions.identity` when ``constraints`` is empty
+CONSTRAINT_ONLY_SEARCH_OPTIONS = ("infeasible_start",)
 
 
 @dataclass(frozen=True)

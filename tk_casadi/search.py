@@ -143,6 +143,15 @@ class SearchOptions:
         bit-identical, the gradient equal to rounding, but that moves IPOPT's path (a
         cart-pole run ended with other rewards), so it is off until a 10-seed check
         shows that learning is not worse (issue 22).
+    infeasible_start : str
+        What a constrained search does from a start that breaks its constraints.
+        ``"ipopt_first"`` (default): IPOPT solves from that start (its filter line search
+        and feasibility restoration), and only when that solve saw no feasible iterate
+        does the phase one run (minimise the largest constraint row, without the return)
+        and IPOPT solve again from its point. ``"phase_one"``: the phase one always runs
+        first. On the 1.0 m cart-pole track the phase one drove the swing-up policies to
+        standing still, where the saturating reward has no gradient (docs/constraints.md).
+        Without constraints it has no effect.
     """
 
     max_iter: int = 60
@@ -164,6 +173,7 @@ class SearchOptions:
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
     precompute_policy: bool = False
+    infeasible_start: str = "ipopt_first"
 
     def __post_init__(self) -> None:
         f = Fields(self)
@@ -172,6 +182,7 @@ class SearchOptions:
         f.real("max_wall_time", "tol", "restart_scale", "stall_tolerance", above=0)
         f.real("random_start_margin", "min_improvement", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
+        f.choice("infeasible_start", ("ipopt_first", "phase_one"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
@@ -652,9 +663,30 @@ class PolicySearch:
     def _solve_once(self, theta0: np.ndarray, p: np.ndarray) -> _Solve:
         cpu0 = time.process_time()
         x0 = np.clip(theta0, self.lbx, self.ubx)
-        phase_one = 0
-        if self.constraints and not self._feasibility(x0, p)[0]:
-            x0, phase_one = self._phase_one(x0, p)
+        if not self.constraints or self._feasibility(x0, p)[0]:
+            return self._ipopt(x0, p, cpu0)
+        if self.options.infeasible_start == "ipopt_first":
+            # IPOPT from the infeasible start (its filter line search and restoration
+            # phase stay near the start's return); the phase one only when that solve
+            # saw no feasible iterate
+            first = self._ipopt(x0, p, cpu0)
+            if first.feasible:
+                return first
+            x1, phase_one = self._phase_one(x0, p)
+            second = self._ipopt(x1, p, cpu0, phase_one)
+            second.iterations += first.iterations
+            second.evaluations += first.evaluations
+            second.gradient_evaluations += first.gradient_evaluations
+            if second.feasible or second.violation <= first.violation:
+                return second
+            first.cpu_time, first.phase_one_iterations = second.cpu_time, phase_one
+            return first
+        x1, phase_one = self._phase_one(x0, p)
+        return self._ipopt(x1, p, cpu0, phase_one)
+
+    def _ipopt(self, x0: np.ndarray, p: np.ndarray, cpu0: float, phase_one: int = 0) -> _Solve:
+        """One IPOPT solve of the search's NLP from ``x0``; ``cpu0`` is the process time at
+        which the solve's accounting began."""
         self._recorder.reset()
         sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, **self._g_bounds)
         stats = self.solver.stats()

@@ -303,10 +303,11 @@ def projection_optimum(u: float, k: float) -> np.ndarray:
     return c - (c @ n - u) / (n @ n) * n
 
 
+@pytest.mark.parametrize("mode", ["ipopt_first", "phase_one"])
 @pytest.mark.parametrize("start", [(0.0, 0.2), (0.0, 1.0)], ids=["feasible", "infeasible"])
-def test_closed_form_constrained_optimum(start):
+def test_closed_form_constrained_optimum(start, mode):
     bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
-    search = toy_search([bound])
+    search = toy_search([bound], infeasible_start=mode)
     theta0 = np.array(start)
     start_feasible = bool(search.constraint_values(theta0, np.zeros(1), np.eye(1)).max() <= 0)
     assert start_feasible == (start == (0.0, 0.2))
@@ -317,7 +318,29 @@ def test_closed_form_constrained_optimum(start):
     assert res.expected_return == pytest.approx(-((want - [2, 3]) ** 2).sum(), abs=1e-6)
     assert res.feasible and res.success
     assert res.constraint_violation == pytest.approx(0.0, abs=1e-6)  # active at the optimum
-    assert (res.phase_one_iterations > 0) == (not start_feasible)
+    # IPOPT reaches this optimum from the infeasible start on its own: the phase one runs
+    # only when asked to always run
+    assert (res.phase_one_iterations > 0) == (not start_feasible and mode == "phase_one")
+
+
+def test_ipopt_first_falls_back_to_the_phase_one_when_it_finds_no_feasible_point():
+    """From (3, 3) (a + 1.645 b = 7.9 against the bound 1) two IPOPT iterations do not
+    reach the feasible set; the phase one then does, and the second solve starts there."""
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
+    start = np.array([3.0, 3.0])
+    results = {}
+    for mode in ("ipopt_first", "phase_one"):
+        search = toy_search([bound], max_iter=2, infeasible_start=mode)
+        x0 = search._p(np.zeros(1), np.eye(1))
+        assert not search._feasibility(start, x0)[0]
+        results[mode] = res = search.solve(start, np.zeros(1), np.eye(1))
+        assert res.feasible and res.phase_one_iterations > 0
+        assert search.constraint_values(res.theta, np.zeros(1), np.eye(1)).max() <= 1e-4
+    first, always = results["ipopt_first"], results["phase_one"]
+    # the fallback's second solve is the phase-one mode's solve; the iterations of the
+    # first, infeasible solve are counted too
+    np.testing.assert_array_equal(first.theta, always.theta)
+    assert first.iterations == always.iterations + 2
 
 
 def test_the_smooth_maximum_version_matches_a_one_dimensional_reference():

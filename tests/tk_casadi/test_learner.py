@@ -437,7 +437,8 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     expected["gp"] = {k: v for k, v in full["gp"].items() if k != "hessian"}
     expected["sparse_gp"]["gp"] = dict(expected["gp"])
     expected["search"] = {k: v for k, v in full["search"].items()
-                          if k not in ("value_with_gradient", "precompute_policy")}
+                          if k not in ("value_with_gradient", "precompute_policy",
+                                       "infeasible_start")}
     assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5
@@ -449,6 +450,24 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     assert exact.identity() != base.identity()
     # the original dict is not modified through identity()
     assert asdict(base)["gp"]["hessian"] == "limited-memory"
+
+
+def test_options_that_act_on_constraints_only_enter_the_identity_with_constraints():
+    """``SearchOptions.infeasible_start`` changes nothing without constraints, so it is
+    left out then (files of unconstrained runs stay valid); with constraints it is in,
+    so a constrained file made before it existed is not taken for one made with it."""
+    from tk_casadi.constraints import StateBound
+
+    plain = LearnerOptions()
+    other = LearnerOptions(search=SearchOptions(infeasible_start="phase_one"))
+    assert "infeasible_start" not in plain.identity()["search"]
+    assert plain.identity() == other.identity()
+    bound = (StateBound(0, -1.0, 1.0),)
+    constrained = LearnerOptions(constraints=bound)
+    assert constrained.identity()["search"]["infeasible_start"] == "ipopt_first"
+    assert (LearnerOptions(constraints=bound,
+                           search=SearchOptions(infeasible_start="phase_one")).identity()
+            != constrained.identity())
 
 
 def test_run_needs_a_generator(plant):
