@@ -303,10 +303,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
     ap.add_argument("--infeasible-start", default="ipopt_first",
-                    choices=("ipopt_first", "phase_one"),
+                    choices=("ipopt_first", "phase_one", "both"),
                     help="a search from a start that breaks the constraint: IPOPT first and "
-                         "the phase one only if it finds no feasible point (default), or "
-                         "the phase one always (SearchOptions.infeasible_start)")
+                         "the phase one only if it finds no feasible point (default), the "
+                         "phase one always, or both and the better kept "
+                         "(SearchOptions.infeasible_start)")
     ap.add_argument("--smoothing", type=float, default=0.25,
                     help="width of the constraint's smooth maximum, in standard deviations")
     ap.add_argument("--episodes", type=int, default=6,

@@ -149,8 +149,10 @@ class SearchOptions:
         and feasibility restoration), and only when that solve saw no feasible iterate
         does the phase one run (minimise the largest constraint row, without the return)
         and IPOPT solve again from its point. ``"phase_one"``: the phase one always runs
-        first. On the 1.0 m cart-pole track the phase one drove the swing-up policies to
-        standing still, where the saturating reward has no gradient (docs/constraints.md).
+        first. ``"both"``: IPOPT from the start and from the phase one's point, the better
+        feasible result kept (two solves whenever the start is infeasible). On the 1.0 m
+        cart-pole track each of the first two sometimes drove a swing-up policy to standing
+        still, where the saturating reward has no gradient (docs/constraints.md).
         Without constraints it has no effect.
     """
 
@@ -182,7 +184,7 @@ class SearchOptions:
         f.real("max_wall_time", "tol", "restart_scale", "stall_tolerance", above=0)
         f.real("random_start_margin", "min_improvement", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
-        f.choice("infeasible_start", ("ipopt_first", "phase_one"))
+        f.choice("infeasible_start", ("ipopt_first", "phase_one", "both"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
@@ -665,24 +667,30 @@ class PolicySearch:
         x0 = np.clip(theta0, self.lbx, self.ubx)
         if not self.constraints or self._feasibility(x0, p)[0]:
             return self._ipopt(x0, p, cpu0)
-        if self.options.infeasible_start == "ipopt_first":
-            # IPOPT from the infeasible start (its filter line search and restoration
-            # phase stay near the start's return); the phase one only when that solve
-            # saw no feasible iterate
-            first = self._ipopt(x0, p, cpu0)
-            if first.feasible:
-                return first
+        mode = self.options.infeasible_start
+        if mode == "phase_one":
             x1, phase_one = self._phase_one(x0, p)
-            second = self._ipopt(x1, p, cpu0, phase_one)
-            second.iterations += first.iterations
-            second.evaluations += first.evaluations
-            second.gradient_evaluations += first.gradient_evaluations
-            if second.feasible or second.violation <= first.violation:
-                return second
-            first.cpu_time, first.phase_one_iterations = second.cpu_time, phase_one
+            return self._ipopt(x1, p, cpu0, phase_one)
+        # IPOPT from the infeasible start (its filter line search and restoration phase
+        # stay near the start's return) ...
+        first = self._ipopt(x0, p, cpu0)
+        if first.feasible and mode == "ipopt_first":
             return first
+        # ... and from the phase one's point: when that solve saw no feasible iterate, or
+        # always ("both": the better feasible result of the two)
         x1, phase_one = self._phase_one(x0, p)
-        return self._ipopt(x1, p, cpu0, phase_one)
+        second = self._ipopt(x1, p, cpu0, phase_one)
+        if first.feasible and second.feasible:
+            chosen = first if first.value >= second.value else second
+        elif first.feasible or second.feasible:
+            chosen = first if first.feasible else second
+        else:
+            chosen = first if first.violation < second.violation else second
+        chosen.iterations = first.iterations + second.iterations
+        chosen.evaluations = first.evaluations + second.evaluations
+        chosen.gradient_evaluations = first.gradient_evaluations + second.gradient_evaluations
+        chosen.cpu_time, chosen.phase_one_iterations = second.cpu_time, phase_one
+        return chosen
 
     def _ipopt(self, x0: np.ndarray, p: np.ndarray, cpu0: float, phase_one: int = 0) -> _Solve:
         """One IPOPT solve of the search's NLP from ``x0``; ``cpu0`` is the process time at

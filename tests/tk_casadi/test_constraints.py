@@ -343,6 +343,27 @@ def test_ipopt_first_falls_back_to_the_phase_one_when_it_finds_no_feasible_point
     assert first.iterations == always.iterations + 2
 
 
+@pytest.mark.parametrize("start", [(0.0, 1.0), (3.0, 3.0)])
+def test_both_keeps_the_better_feasible_of_the_two_solves(start):
+    """``"both"`` solves from the start and from the phase one's point and returns the
+    better feasible result: never worse than either single mode's, with the iterations of
+    the two solves."""
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
+    out = {}
+    for mode in ("ipopt_first", "phase_one", "both"):
+        search = toy_search([bound], max_iter=5, infeasible_start=mode)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SearchWarning)
+            out[mode] = search.solve(np.array(start), np.zeros(1), np.eye(1))
+    both = out["both"]
+    assert both.feasible and both.phase_one_iterations > 0
+    # from these starts the first solve of "ipopt_first" is feasible, so it is its result
+    assert out["ipopt_first"].phase_one_iterations == 0
+    assert both.expected_return == max(out["phase_one"].expected_return,
+                                       out["ipopt_first"].expected_return)
+    assert both.iterations == 5 + out["phase_one"].iterations
+
+
 def test_the_smooth_maximum_version_matches_a_one_dimensional_reference():
     """The smooth-max row is active at the optimum and increasing in ``a``, so the
     reference solves KS(a, b) = 0 for ``a(b)`` (Brent) and minimises the objective over
