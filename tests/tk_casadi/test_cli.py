@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tk_casadi.cli import main
 
@@ -101,7 +102,6 @@ def test_param_values_are_parsed_by_the_declared_type(tmp_path):
 
 
 def test_parse_params_types_and_messages():
-    import pytest
 
     from tk_casadi.cli.common import parse_params
     from tk_casadi.errors import OptionError
@@ -163,7 +163,6 @@ def test_a_failed_write_after_the_run_goes_to_a_fallback_file(tmp_path, capsys,
 
 
 def test_library_errors_are_one_line_and_bugs_keep_their_traceback(monkeypatch, capsys):
-    import pytest
 
     import tk_casadi.cli.export as cli_export
     from tk_casadi.errors import NotPositiveDefiniteError
@@ -228,8 +227,6 @@ def test_limit_blas_threads_sets_one_thread_unless_the_user_sized_the_pools():
 def test_parse_constraint_reads_names_indices_open_sides_and_risks():
     import math
 
-    import pytest
-
     from tk_casadi.cli.common import parse_constraint
     from tk_casadi.errors import OptionError
 
@@ -266,3 +263,28 @@ def test_learn_with_the_rail_as_a_constraint_records_events_and_feasibility(tmp_
 def test_constrained_needs_a_plant_that_states_limits(capsys):
     assert main(["learn", "--plant", "cartpole", "--constrained", "--episodes", "1"]) == 2
     assert "states no limits" in capsys.readouterr().err
+
+
+def test_learn_takes_a_risk_schedule_and_the_infeasible_start_rule(tmp_path):
+    out_json = tmp_path / "run.json"
+    rc = main(["learn", "--plant", "cartpole", "--param", "track_limit=0.3", "--constrained",
+               "--risk", "0.1", "--risk-schedule", "1,0.5", "--infeasible-start", "both",
+               "--episodes", "1", "--basis", "4", "--horizon", "6", "--max-iter", "3",
+               "--out", str(out_json)])
+    assert rc == 0
+    options = json.loads(out_json.read_text())["options"]
+    assert options["constraint_risk_schedule"] == [1.0, 0.5, 0.1]
+    assert options["search"]["infeasible_start"] == "both"
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--risk-schedule", "1,1"], "acts on constraints only"),
+    (["--infeasible-start", "both"], "acts on constraints only"),
+    (["--constrained", "--risk-schedule", "1,x"], "comma-separated numbers"),
+    (["--constrained", "--risk-schedule", "1,0"], "risk"),
+])
+def test_constraint_options_without_constraints_or_malformed_are_refused(extra, message,
+                                                                         capsys):
+    argv = ["learn", "--plant", "cartpole", "--param", "track_limit=0.3", "--episodes", "1"]
+    assert main(argv + extra) == 2
+    assert message in capsys.readouterr().err

@@ -137,9 +137,32 @@ def _learn_constraints(args, plant) -> tuple:
     return tuple(bounds)
 
 
+def _risk_schedule(args, constraints) -> tuple[float, ...] | None:
+    """``--risk-schedule`` as ``LearnerOptions.constraint_risk_schedule``: its risks, then
+    ``--risk`` (None without the option)."""
+    from tk_casadi.errors import OptionError
+
+    if args.risk_schedule is None:
+        return None
+    if not constraints:
+        raise OptionError("--risk-schedule acts on constraints only; give --constraint or "
+                          "--constrained")
+    try:
+        risks = [float(v) for v in args.risk_schedule.split(",") if v.strip()]
+    except ValueError:
+        raise OptionError(f"--risk-schedule expects comma-separated numbers, got "
+                          f"{args.risk_schedule!r}") from None
+    if not risks:
+        raise OptionError("--risk-schedule is empty")
+    return tuple(risks) + (args.risk,)
+
+
 def _cmd_learn(args) -> int:
+    from dataclasses import replace
+
     import models
     from tk_casadi.cli.common import check_writable, parse_params
+    from tk_casadi.errors import OptionError
     from tk_casadi.gp import GPFitOptions
     from tk_casadi.learner import Learner, LearnerOptions
     from tk_casadi.search import SearchOptions
@@ -152,10 +175,16 @@ def _cmd_learn(args) -> int:
 
         check_video(plant, args.video)
     constraints = _learn_constraints(args, plant)
+    schedule = _risk_schedule(args, constraints)
+    search = SearchOptions(max_iter=args.max_iter, max_wall_time=args.max_time)
+    if args.infeasible_start is not None:
+        if not constraints:
+            raise OptionError("--infeasible-start acts on constraints only; give "
+                              "--constraint or --constrained")
+        search = replace(search, infeasible_start=args.infeasible_start)
     opts = LearnerOptions(episodes=args.episodes, n_basis=args.basis, horizon=args.horizon,
-                          gp=GPFitOptions(), search=SearchOptions(max_iter=args.max_iter,
-                                                                  max_wall_time=args.max_time),
-                          constraints=constraints)
+                          gp=GPFitOptions(), search=search, constraints=constraints,
+                          constraint_risk_schedule=schedule)
     for b in constraints:
         print(f"constraint: {plant.state_names[b.index]} in [{b.lower:g}, {b.upper:g}] with "
               f"probability >= {1 - b.risk:g} at every predicted step ({b.kappa} margin "
@@ -213,6 +242,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="allowed probability of breaking a constraint at one step")
     p.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"),
                    help="margin of the chance constraints (see docs/constraints.md)")
+    p.add_argument("--risk-schedule", default=None, metavar="R1,R2,...",
+                   help="risks of the first controlled episodes, after which --risk holds "
+                        "(e.g. 1,1,1: the predicted mean only must keep the constraints "
+                        "while the model is young; default: --risk from the start)")
+    p.add_argument("--infeasible-start", default=None,
+                   choices=("ipopt_first", "phase_one", "both"),
+                   help="a constrained search from a start that breaks the constraints "
+                        "(SearchOptions.infeasible_start; see docs/constraints.md)")
     p.add_argument("--out", default=None,
                    help="write the episode log, model and policy as JSON (export reads it)")
     p.add_argument("--plot", default=None,
