@@ -45,9 +45,9 @@ Variants (rows):
 
 * ``default``: :func:`tk_casadi.rollout.build_return_function`, the per-step MX graph
   inlined H times into one MX graph, the compiled GP-moments routine of
-  :mod:`tk_casadi.fused_moments` (one node per step, holding the data);
+  :mod:`tk_casadi.native.fused_moments` (one node per step, holding the data);
 * ``pair kernel``: the previous default, the step's MX graph around the compiled pair
-  kernel of :mod:`tk_casadi.pairsum` (one node per output pair), data as constants;
+  kernel of :mod:`tk_casadi.native.pairsum` (one node per output pair), data as constants;
 * ``pure MX``: ``default`` with ``use_kernel=False``;
 * ``mapaccum``: the library's step Function rolled by ``Function.mapaccum`` instead of
   the Python loop of calls;
@@ -110,13 +110,13 @@ from tests.reference.rounding import (  # noqa: E402
     permute_data,
     perturbed,
 )
-from tk_casadi import pairsum  # noqa: E402
 from tk_casadi.gp import fit_gp  # noqa: E402
 from tk_casadi.moments import (  # noqa: E402
     gp_moments_graph,
     pair_weights,
     saturating_cost_moments,
 )
+from tk_casadi.native import pairsum  # noqa: E402
 from tk_casadi.policy import RBFPolicy  # noqa: E402
 from tk_casadi.rollout import (  # noqa: E402
     DynamicsData,
@@ -359,7 +359,7 @@ def build_library(pb: Problem, use_kernel: bool) -> Built:
 
 def pair_kernel_step(pb: Problem) -> ca.Function:
     """The previous default step: the MX graph around the compiled pair kernel of
-    :mod:`tk_casadi.pairsum` (one node per output pair), data as constants."""
+    :mod:`tk_casadi.native.pairsum` (one node per output pair), data as constants."""
     D = pb.spec.state_dim
     syms = {"X": ca.DM(pb.data.inputs), "beta": ca.DM(pb.data.beta),
             "H": ca.DM(pb.data.log_hyp)}

@@ -56,7 +56,7 @@ def versions() -> dict[str, str]:
     """Versions of the packages that shape a result's numbers (tk_casadi, CasADi, NumPy,
     SciPy) and of Python; the machine (``platform.machine()``), the CPU model and the
     build of the compiled routines (``compiled``: ``-march=<target> (<compiler>)`` or
-    ``pure MX``, see :func:`tk_casadi.compiled.build_description`), which decide the
+    ``pure MX``, see :func:`tk_casadi.native.compiled.build_description`), which decide the
     rounding."""
     import platform
 
@@ -64,7 +64,7 @@ def versions() -> dict[str, str]:
     import scipy
 
     from tk_casadi import __version__
-    from tk_casadi.compiled import build_description, cpu_model
+    from tk_casadi.native.compiled import build_description, cpu_model
 
     return {"tk_casadi": __version__, "casadi": casadi.__version__,
             "numpy": np.__version__, "scipy": scipy.__version__,

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tk_casadi.fused_moments import fused_gp_moments
 from tk_casadi.gp import GPModel, SparseGPModel
 from tk_casadi.gp.moment_matching import gp_moments_graph
 from tk_casadi.moments import saturating_cost_graph, trig_moments_graph
+from tk_casadi.native.fused_moments import fused_gp_moments
 from tk_casadi.plant import Plant, augment_angles
 from tk_casadi.policy import Policy
 from tk_casadi.validation import Fields
@@ -196,7 +196,7 @@ def build_step_function(data: DynamicsData, policy: Policy, spec: RolloutSpec,
 
     ``r_next`` is the expected reward (eq. 10) at the predicted state. With
     ``use_kernel`` (default) the n-point part of the GP moment matching runs in the
-    compiled routine of :mod:`tk_casadi.fused_moments` when it can be built (first
+    compiled routine of :mod:`tk_casadi.native.fused_moments` when it can be built (first
     derivatives only); ``use_kernel=False`` keeps the graph pure MX (what symbolic export
     and ``serialize`` need).
     """

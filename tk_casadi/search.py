@@ -81,7 +81,8 @@ class SearchOptions:
     verbose : bool
         Print IPOPT's iteration log.
     use_kernel : bool
-        Use the compiled pair-sum routine for the GP covariance (see :mod:`tk_casadi.pairsum`).
+        Use the compiled pair-sum routine for the GP covariance
+        (see :mod:`tk_casadi.native.pairsum`).
     random_starts : int
         Extra solves from fresh random policy parameters (the policy's own initialisation
         around the initial-state distribution, drawn from the ``rng`` given to

@@ -136,7 +136,7 @@ def test_functions_match_independent_references(bundle, plant):
 
 
 def test_check_pure_refuses_the_compiled_routine(bundle):
-    from tk_casadi.compiled import disabled
+    from tk_casadi.native.compiled import disabled
     from tk_casadi.rollout import build_step_function
 
     step = build_step_function(DynamicsData.from_model(bundle.model), bundle.policy,

@@ -1,4 +1,4 @@
-"""The compiled GP-moments routine of :mod:`tk_casadi.fused_moments`.
+"""The compiled GP-moments routine of :mod:`tk_casadi.native.fused_moments`.
 
 References: the routine's outputs against a plain NumPy loop over the pairs (written from
 the formulas in the module docstring, not from the C code); its reverse and forward
@@ -29,9 +29,9 @@ import pytest
 
 from tests.reference.rounding import assert_all_within_floor, assert_within_floor, floor_of
 from tk_casadi.errors import DataError
-from tk_casadi.fused_moments import compiled_gp_moments, fused_gp_moments, pair_index
 from tk_casadi.gp import posterior
 from tk_casadi.moments import gp_moments_graph
+from tk_casadi.native.fused_moments import compiled_gp_moments, fused_gp_moments, pair_index
 
 # the last two: wider than 16 inputs (the helicopter has 19), rows not a multiple of 8
 SIZES = [(5, 1, 1), (8, 2, 2), (37, 3, 3), (41, 6, 4), (29, 19, 2), (67, 17, 3)]
@@ -257,7 +257,7 @@ def test_routine_owns_a_copy_of_its_data():
 def test_loading_the_routine_keeps_subnormal_floats():
     """Compiled with -ffast-math, linked without it (which would set flush-to-zero)."""
     code = ("import numpy as np\n"
-            "from tk_casadi.fused_moments import compiled_gp_moments\n"
+            "from tk_casadi.native.fused_moments import compiled_gp_moments\n"
             "X = np.ones((4, 2)); b = np.ones((4, 1))\n"
             "assert compiled_gp_moments(X, b, np.eye(4)[None]) is not None\n"
             "tiny = np.float64(2.2250738585072014e-308)\n"

@@ -576,13 +576,13 @@ def test_mixing_sx_and_mx_raises_type_error(call):
 
 def test_pair_sum_path_matches_plain_graph_with_numeric_and_symbolic_weights():
     """gp_moments_graph through a pair kernel (here the pure-MX reduction of
-    tk_casadi.pairsum) equals the plain graph, with weights given as numbers or as
+    tk_casadi.native.pairsum) equals the plain graph, with weights given as numbers or as
     MX symbols bound later."""
     import casadi as ca
 
     from tk_casadi.gp import posterior
     from tk_casadi.moments import gp_moments_graph, pair_weights
-    from tk_casadi.pairsum import pair_sum_mx
+    from tk_casadi.native.pairsum import pair_sum_mx
 
     rng = np.random.default_rng(11)
     n, D, E = 15, 3, 2

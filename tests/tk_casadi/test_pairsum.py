@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tests.reference.rounding import assert_within_floor, floor_of
-from tk_casadi.pairsum import pair_sum, pair_sum_mx
+from tk_casadi.native.pairsum import pair_sum, pair_sum_mx
 
 KERNEL = pair_sum(37, 3)
 pytestmark = pytest.mark.skipif(KERNEL is None, reason="no C compiler: pure-MX fallback")
@@ -64,7 +64,7 @@ def test_reverse_and_forward_derivatives_match_pure_mx(case):
 def test_loading_the_kernel_keeps_subnormal_floats():
     """-ffast-math at link time would switch on flush-to-zero for the whole process."""
     code = ("import numpy as np\n"
-            "from tk_casadi.pairsum import pair_sum\n"
+            "from tk_casadi.native.pairsum import pair_sum\n"
             "assert pair_sum(11, 2) is not None\n"
             "tiny = np.float64(2.2250738585072014e-308)\n"
             "print(bool(tiny / 4 != 0))\n")

@@ -60,7 +60,7 @@ from tests.tk_casadi.rollout_cases import (
     rbf_policy,
     rbf_theta,
 )
-from tk_casadi.fused_moments import compiled_gp_moments
+from tk_casadi.native.fused_moments import compiled_gp_moments
 from tk_casadi.plant import augment_angles
 from tk_casadi.policy import LinearPolicy, LinearPolicyParams
 from tk_casadi.rollout import (

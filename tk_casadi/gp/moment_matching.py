@@ -37,7 +37,7 @@ def pair_weights(beta: np.ndarray, iK: np.ndarray | None, model_uncertainty: boo
     """Data-only weights ``W_ab = beta_a beta_b^T - delta_ab iK_a`` for ``b <= a``.
 
     With them, ``S_ab = |R|^-1/2 sum_ij W_ab,ij Q_ab,ij`` (before centring), which is what
-    the compiled pair-sum routine of :mod:`tk_casadi.pairsum` evaluates.
+    the compiled pair-sum routine of :mod:`tk_casadi.native.pairsum` evaluates.
     """
     E = beta.shape[1]
     out = {}
@@ -71,7 +71,7 @@ def gp_moments_graph(X, beta, iK, log_hyp, m, s, model_uncertainty: bool = True,
         posterior mean function only, plus PILCO ``gp2``'s diagonal jitter
         :data:`GP2_JITTER`.
     pair_sum : callable ``(A, B, u, w, W) -> sum_ij W_ij exp(u_i + w_j + (A B^T)_ij)``,
-        optional; e.g. the compiled :func:`tk_casadi.pairsum.pair_sum`. When given,
+        optional; e.g. the compiled :func:`tk_casadi.native.pairsum.pair_sum`. When given,
         ``weights`` (from :func:`pair_weights`) must be too, and the O(n^2) part of ``S``
         goes through it instead of n x n MX operations. The result is the same to rounding.
 

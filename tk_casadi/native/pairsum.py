@@ -19,12 +19,12 @@ it with :func:`casadi.external`. CasADi then differentiates through it like any 
 It is hand-written because no library offers this fused reduction; it is checked against
 the pure-MX formula and finite differences in the tests.
 
-The rollout's default is now :mod:`tk_casadi.fused_moments`, which compiles the whole
+The rollout's default is now :mod:`tk_casadi.native.fused_moments`, which compiles the whole
 n-point part of a GP-moments step; this pair sum remains for the benchmark's
 previous-default variants and as a building block of
 :func:`tk_casadi.gp.moment_matching.gp_moments_graph`.
 
-Compiling, caching and loading are :mod:`tk_casadi.compiled`'s: if anything fails there,
+Compiling, caching and loading are :mod:`tk_casadi.native.compiled`'s: if anything fails there,
 :func:`pair_sum` returns None (after a :class:`~tk_casadi.errors.CompiledCodeWarning`) and
 callers fall back to the pure-MX graph.
 """
@@ -35,7 +35,7 @@ from functools import cache
 
 import casadi as ca
 
-from tk_casadi.compiled import compile_library, disabled, load_external
+from tk_casadi.native.compiled import compile_library, disabled, load_external
 
 __all__ = ["library_path", "pair_sum", "pair_sum_mx"]
 
@@ -254,7 +254,7 @@ def pair_sum(n: int, k: int) -> ca.Function | None:
     """The compiled pair sum ``(A[n,k], B[n,k], u[n], w[n], W[n,n]) -> s`` or None.
 
     ``s = sum_ij W_ij exp(u_i + w_j + (A B^T)_ij)``. None when compiled code is unavailable
-    (see :mod:`tk_casadi.compiled`; ``TK_CASADI_PURE_MX=1`` disables it).
+    (see :mod:`tk_casadi.native.compiled`; ``TK_CASADI_PURE_MX=1`` disables it).
     """
     return load_external(*_source(int(n), int(k)))
 

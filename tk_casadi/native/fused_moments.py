@@ -14,7 +14,7 @@ with ``P_a = iL_a B_a^-1 iL_a``, ``U_ab = L_a^-1 (Qm - L_a / 2) L_a^-1``,
 ``Qm = R_ab^-1 s / 2``, ``L_a = diag(ell_a^2)``, ``c_ab = 2 log alpha_a + 2 log alpha_b``.
 :func:`fused_gp_moments` keeps the D x D algebra as MX operations and sends all n-point work
 to one compiled routine, so that neither CasADi's forward nor its reverse sweep touches an
-n x D matrix. (The pair sum of :mod:`tk_casadi.pairsum` fused only the n x n sum;
+n x D matrix. (The pair sum of :mod:`tk_casadi.native.pairsum` fused only the n x n sum;
 the n x D products around it, ``u``, ``w`` and their adjoints, stayed MX nodes, and with the
 kernel's own adjoint re-evaluating every ``exp``, return + gradient cost 4x the return.)
 
@@ -40,7 +40,7 @@ into nothing, but the routine's derivative rules treat them as constants).
 
 The training-set size, dimensions and the model-uncertainty switch are compile-time
 constants: one library per ``(n, D, E, model_uncertainty)``, compiled once and cached by
-:func:`tk_casadi.compiled.compile_library` (about a second). Without a C compiler,
+:func:`tk_casadi.native.compiled.compile_library` (about a second). Without a C compiler,
 :func:`compiled_gp_moments` returns None and callers use the pure-MX graph.
 """
 
@@ -49,16 +49,16 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from tk_casadi.compiled import load_external
 from tk_casadi.errors import DataError
 from tk_casadi.gp.moment_matching import GP2_JITTER
+from tk_casadi.native.compiled import load_external
 from tk_casadi.symbolic import flush_tiny
 
 __all__ = ["fused_gp_moments", "compiled_gp_moments", "pair_index"]
 
 
 _SOURCE = r"""
-/* tk_casadi.fused_moments: see the module docstring. */
+/* tk_casadi.native.fused_moments: see the module docstring. */
 #include <math.h>
 #include <string.h>
 #include <stdint.h>

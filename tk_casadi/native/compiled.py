@@ -1,11 +1,11 @@
 """Compiling and loading the hand-written C routines, with a verified cache.
 
-The rollout's hot loops (:mod:`tk_casadi.fused_moments`, :mod:`tk_casadi.pairsum`) are C
-functions with CasADi's external-function interface. This module compiles them with the
-system C compiler, caches the shared libraries, and loads them with
-:func:`casadi.external`. Every way this can fail ends in the same place: a
-:class:`~tk_casadi.errors.CompiledCodeWarning` saying why, and ``None``, on which callers
-build the pure-MX graph instead (same numbers, slower). Failures covered:
+The rollout's hot loops (:mod:`tk_casadi.native.fused_moments`,
+:mod:`tk_casadi.native.pairsum`) are C functions with CasADi's external-function
+interface. This module compiles them with the system C compiler, caches the shared
+libraries, and loads them with :func:`casadi.external`. Every way this can fail ends in
+the same place: a :class:`~tk_casadi.errors.CompiledCodeWarning` saying why, and
+``None``, on which callers build the pure-MX graph instead (same numbers, slower). Failures covered:
 
 * no C compiler, or a compile or link error;
 * an unwritable or unusable cache folder (e.g. ``TK_CASADI_CACHE=/proc/tk``);
