@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tk_casadi.errors import OptionError, StudyFolderError
+from tk_casadi.errors import DataError, OptionError, StudyFolderError
 from tk_casadi.results import write_result
 from tk_casadi.study import Budgets, StoredSource, StudyConfig, Target, run_study
 from tk_casadi.study.progress import Progress
@@ -378,6 +378,33 @@ def test_cli_study_gives_one_line_errors(capsys):
     assert "no target(s) ['x9']" in capsys.readouterr().err
     assert main(["study", "cartpole", "--seeds", "0"]) == 2
     assert "--seeds must be >= 1" in capsys.readouterr().err
+    assert main(["study", "cartpole", "--episodes", "0"]) == 2
+    assert "--episodes must be >= 1" in capsys.readouterr().err
+
+
+def test_episodes_option_changes_the_run_configuration_and_says_so(tmp_path):
+    """``--episodes N``: every run gets 1 + N target episodes, the report's notes say it,
+    and a run file of the default count is not reused for it."""
+    import argparse
+
+    from tk_casadi.cli.study import add_study_arguments, study_from_args
+
+    p = argparse.ArgumentParser()
+    add_study_arguments(p)
+    default = study_from_args(p.parse_args(["cartpole", "--quick"]))
+    longer = study_from_args(p.parse_args(["cartpole", "--quick", "--episodes", "3"]))
+    assert (default.episodes, longer.episodes) == (2, 3)
+    assert longer.notes[:-1] == default.notes
+    assert "1 + 3 per run" in longer.notes[-1] and "default is 1 + 2" in longer.notes[-1]
+    assert default.with_episodes(default.episodes) is default
+    same = study_from_args(p.parse_args(["cartpole", "--quick", "--episodes", "2"]))
+    assert same == default
+    # a finished run of the default count fails validation for the longer study
+    from tk_casadi.study.runner import validate_run
+
+    record = {"algorithm": "pilco", "seed": 0, "rewards": [0.0] * 3}
+    with pytest.raises(DataError, match="needs 4 rewards"):
+        validate_run(record, "pilco", 0, longer.episodes)
 
 
 def test_the_catalog_studies_match_the_paper_tables():

@@ -29,6 +29,9 @@ def add_study_arguments(p: argparse.ArgumentParser, with_name: bool = True) -> N
                    help="algorithm names (default: the paper's eight rows)")
     p.add_argument("--targets", nargs="+", default=None, metavar="T",
                    help="target names (default: all of the study's)")
+    p.add_argument("--episodes", type=int, default=None, metavar="N",
+                   help="controlled target episodes per run after the first (default: "
+                        "the study's; another count is another configuration)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="local worker processes (default: one per core)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
@@ -57,8 +60,11 @@ def study_from_args(args):
     if args.workers is not None and args.scheduler is not None:
         raise OptionError("--workers is for local processes; with --scheduler the Dask "
                           "cluster's workers run the study")
-    return config.select(seeds=None if args.seeds is None else range(args.seeds),
-                         algorithms=args.algorithms, targets=args.targets)
+    if args.episodes is not None and args.episodes < 1:
+        raise OptionError(f"--episodes must be >= 1, got {args.episodes}")
+    config = config.select(seeds=None if args.seeds is None else range(args.seeds),
+                           algorithms=args.algorithms, targets=args.targets)
+    return config if args.episodes is None else config.with_episodes(args.episodes)
 
 
 def _cmd_study(args) -> int:

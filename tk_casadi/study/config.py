@@ -374,6 +374,17 @@ class StudyConfig:
             changes["targets"] = tuple(by_name[t] for t in targets)
         return dataclasses.replace(self, **changes)
 
+    def with_episodes(self, episodes: int) -> StudyConfig:
+        """A copy with ``episodes`` controlled target episodes per run (after the first),
+        and a note saying so (the study's own notes state its default count). The runs'
+        configurations include the count, so a folder's runs of another count are not
+        reused."""
+        if episodes == self.episodes:
+            return self
+        note = (f"target episodes set to 1 + {episodes} per run (the study's default is "
+                f"1 + {self.episodes})")
+        return dataclasses.replace(self, episodes=episodes, notes=self.notes + (note,))
+
     def to_dict(self) -> dict:
         """The configuration as plain JSON-able data (the source's kind included)."""
         d = dataclasses.asdict(self)
