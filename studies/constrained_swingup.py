@@ -303,7 +303,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
     ap.add_argument("--infeasible-start", default="ipopt_first",
-                    choices=("ipopt_first", "phase_one", "both"),
+                    choices=("ipopt_first", "phase_one", "both", "fallback"),
                     help="a search from a start that breaks the constraint: IPOPT first and "
                          "the phase one only if it finds no feasible point (default), the "
                          "phase one always, or both and the better kept "

@@ -151,7 +151,9 @@ class SearchOptions:
         does the phase one run (minimise the largest constraint row, without the return)
         and IPOPT solve again from its point. ``"phase_one"``: the phase one always runs
         first. ``"both"``: IPOPT from the start and from the phase one's point, the better
-        feasible result kept (two solves whenever the start is infeasible). On the 1.0 m
+        feasible result kept (two solves whenever the start is infeasible). ``"fallback"``:
+        as ``"both"``, but the second solve only when the first saw no feasible point or
+        ended below the start's predicted return. On the 1.0 m
         cart-pole track each of the first two sometimes drove a swing-up policy to standing
         still, where the saturating reward has no gradient (docs/constraints.md).
         Without constraints it has no effect.
@@ -185,7 +187,7 @@ class SearchOptions:
         f.real("max_wall_time", "tol", "restart_scale", "stall_tolerance", above=0)
         f.real("random_start_margin", "min_improvement", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
-        f.choice("infeasible_start", ("ipopt_first", "phase_one", "both"))
+        f.choice("infeasible_start", ("ipopt_first", "phase_one", "both", "fallback"))
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
@@ -677,8 +679,13 @@ class PolicySearch:
         first = self._ipopt(x0, p, cpu0)
         if first.feasible and mode == "ipopt_first":
             return first
-        # ... and from the phase one's point: when that solve saw no feasible iterate, or
-        # always ("both": the better feasible result of the two)
+        if mode == "fallback" and first.feasible:
+            start_value = float(self._objective(x0, p))
+            if not np.isfinite(start_value) or first.value >= start_value:
+                return first
+        # ... and from the phase one's point: when that solve saw no feasible iterate
+        # ("ipopt_first"), or ended below the (infeasible) start's return ("fallback"), or
+        # always ("both"): the better feasible result of the two
         x1, phase_one = self._phase_one(x0, p)
         second = self._ipopt(x1, p, cpu0, phase_one)
         if first.feasible and second.feasible:

@@ -437,3 +437,25 @@ def test_without_constraints_the_result_says_feasible(gp_problem):
         res = search.solve(theta, M0, S0)
     assert res.feasible and math.isnan(res.constraint_violation)
     assert res.phase_one_iterations == 0 and search.constraint_values(theta, M0, S0).size == 0
+
+
+def test_fallback_solves_again_only_when_ipopt_lost_the_starts_return():
+    """``"fallback"``: from (10, 10) (return -113, infeasible) IPOPT alone reaches the
+    constrained optimum (-9.5), above the start's return, so there is one solve; from
+    (0, 1) (return -8, infeasible) the optimum is below the start's return, so the phase
+    one and a second solve run, as under ``"both"``."""
+    bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
+
+    def solve(start, mode):
+        search = toy_search([bound], max_iter=10, infeasible_start=mode)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SearchWarning)
+            return search.solve(np.array(start), np.zeros(1), np.eye(1))
+
+    far = solve((10.0, 10.0), "fallback")
+    assert far.feasible and far.phase_one_iterations == 0
+    assert far.expected_return > -113
+    near, both = solve((0.0, 1.0), "fallback"), solve((0.0, 1.0), "both")
+    assert near.phase_one_iterations > 0
+    np.testing.assert_array_equal(near.theta, both.theta)
+    assert near.iterations == both.iterations

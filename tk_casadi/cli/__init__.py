@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(e.g. 1,1,1: the predicted mean only must keep the constraints "
                         "while the model is young; default: --risk from the start)")
     p.add_argument("--infeasible-start", default=None,
-                   choices=("ipopt_first", "phase_one", "both"),
+                   choices=("ipopt_first", "phase_one", "both", "fallback"),
                    help="a constrained search from a start that breaks the constraints "
                         "(SearchOptions.infeasible_start; see docs/constraints.md)")
     p.add_argument("--out", default=None,
