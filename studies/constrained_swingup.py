@@ -302,12 +302,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="risks of the first controlled episodes, before --risk holds "
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
-    ap.add_argument("--infeasible-start", default="ipopt_first",
+    ap.add_argument("--infeasible-start", default="both",
                     choices=("ipopt_first", "phase_one", "both", "fallback"),
-                    help="a search from a start that breaks the constraint: IPOPT first and "
-                         "the phase one only if it finds no feasible point (default), the "
-                         "phase one always, or both and the better kept "
-                         "(SearchOptions.infeasible_start)")
+                    help="a search from a start that breaks the constraint: IPOPT from it "
+                         "and from a phase one's point, the better kept (default), or one "
+                         "of the single rules (SearchOptions.infeasible_start)")
     ap.add_argument("--smoothing", type=float, default=0.25,
                     help="width of the constraint's smooth maximum, in standard deviations")
     ap.add_argument("--episodes", type=int, default=6,

@@ -146,17 +146,17 @@ class SearchOptions:
         shows that learning is not worse (issue 22).
     infeasible_start : str
         What a constrained search does from a start that breaks its constraints.
-        ``"ipopt_first"`` (default): IPOPT solves from that start (its filter line search
-        and feasibility restoration), and only when that solve saw no feasible iterate
-        does the phase one run (minimise the largest constraint row, without the return)
-        and IPOPT solve again from its point. ``"phase_one"``: the phase one always runs
-        first. ``"both"``: IPOPT from the start and from the phase one's point, the better
-        feasible result kept (two solves whenever the start is infeasible). ``"fallback"``:
-        as ``"both"``, but the second solve only when the first saw no feasible point or
-        ended below the start's predicted return. On the 1.0 m
-        cart-pole track each of the first two sometimes drove a swing-up policy to standing
-        still, where the saturating reward has no gradient (docs/constraints.md).
-        Without constraints it has no effect.
+        ``"both"`` (default): IPOPT solves from that start (its filter line search and
+        feasibility restoration) and again from the point of a phase one (minimise the
+        largest constraint row, without the return), and the better feasible result is
+        kept: two solves whenever the start is infeasible. ``"phase_one"``: the phase
+        one, then one solve. ``"ipopt_first"``: one solve from the start, and the phase
+        one with a second solve only when it saw no feasible point. ``"fallback"``: as
+        ``"ipopt_first"``, and the second solve also when the first ended below the
+        start's predicted return. On the 1.0 m cart-pole track each single rule drove
+        some swing-up policies to standing still, where the saturating reward has no
+        gradient; ``"both"`` swung up in the most seeds (docs/constraints.md). Without
+        constraints it has no effect.
     """
 
     max_iter: int = 60
@@ -178,7 +178,7 @@ class SearchOptions:
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
     precompute_policy: bool = False
-    infeasible_start: str = "ipopt_first"
+    infeasible_start: str = "both"
 
     def __post_init__(self) -> None:
         f = Fields(self)

@@ -303,7 +303,7 @@ def projection_optimum(u: float, k: float) -> np.ndarray:
     return c - (c @ n - u) / (n @ n) * n
 
 
-@pytest.mark.parametrize("mode", ["ipopt_first", "phase_one"])
+@pytest.mark.parametrize("mode", ["ipopt_first", "phase_one", "both", "fallback"])
 @pytest.mark.parametrize("start", [(0.0, 0.2), (0.0, 1.0)], ids=["feasible", "infeasible"])
 def test_closed_form_constrained_optimum(start, mode):
     bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
@@ -319,8 +319,9 @@ def test_closed_form_constrained_optimum(start, mode):
     assert res.feasible and res.success
     assert res.constraint_violation == pytest.approx(0.0, abs=1e-6)  # active at the optimum
     # IPOPT reaches this optimum from the infeasible start on its own: the phase one runs
-    # only when asked to always run
-    assert (res.phase_one_iterations > 0) == (not start_feasible and mode == "phase_one")
+    # from an infeasible start unless the rule is to try IPOPT alone first (and from this
+    # start the optimum is below the start's return, so "fallback" runs it too)
+    assert (res.phase_one_iterations > 0) == (not start_feasible and mode != "ipopt_first")
 
 
 def test_ipopt_first_falls_back_to_the_phase_one_when_it_finds_no_feasible_point():

@@ -464,7 +464,7 @@ def test_options_that_act_on_constraints_only_enter_the_identity_with_constraint
     assert plain.identity() == other.identity()
     bound = (StateBound(0, -1.0, 1.0),)
     constrained = LearnerOptions(constraints=bound)
-    assert constrained.identity()["search"]["infeasible_start"] == "ipopt_first"
+    assert constrained.identity()["search"]["infeasible_start"] == "both"
     assert (LearnerOptions(constraints=bound,
                            search=SearchOptions(infeasible_start="phase_one")).identity()
             != constrained.identity())
