@@ -54,6 +54,7 @@ from studies.cartpole_swingup import (  # noqa: E402
 from tk_casadi.constraints import bounds_from_plant  # noqa: E402
 from tk_casadi.learner import Learner, run_episode  # noqa: E402
 from tk_casadi.results import load_result, write_result  # noqa: E402
+from tk_casadi.search import PHASE_ONE_MAX_ITER, PHASE_ONE_MAX_WALL_TIME  # noqa: E402
 
 ARMS = ("unconstrained", "constrained")
 EVAL_SEED = 7919
@@ -143,7 +144,8 @@ def run_arm(arm: str, seed: int, cfg: dict, workers: int = 1) -> dict:
 
 
 #: settings only the constrained arm uses (left out of the unconstrained arm's configuration)
-CONSTRAINT_SETTINGS = ("risk", "kappa", "smoothing", "risk_schedule", "infeasible_start")
+CONSTRAINT_SETTINGS = ("risk", "kappa", "smoothing", "risk_schedule", "infeasible_start",
+                       "phase_one_budget")
 
 
 def run_config(cfg: dict, arm: str, seed: int) -> dict:
@@ -275,7 +277,10 @@ def config_from_args(args: argparse.Namespace) -> dict:
             "track_limit": args.track_limit, "risk": args.risk, "kappa": args.kappa,
             "smoothing": args.smoothing, "eval_trials": args.eval_trials,
             "risk_schedule": _risks(args.risk_schedule, args.risk),
-            "infeasible_start": args.infeasible_start}
+            "infeasible_start": args.infeasible_start,
+            # the search's phase-one limits (constants of tk_casadi.search; files made
+            # before they existed are not reused)
+            "phase_one_budget": [PHASE_ONE_MAX_ITER, PHASE_ONE_MAX_WALL_TIME]}
 
 
 def _risks(text: str, final: float) -> list[float]:

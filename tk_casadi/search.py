@@ -400,6 +400,13 @@ class _BestFeasibleIterate(_BestIterate):
 PHASE_ONE_MARGIN = 0.1
 #: width of the smooth maximum over several NLP rows that the phase one minimises
 PHASE_ONE_SMOOTHING = 0.05
+#: the phase one's budget: at most this many IPOPT iterations and seconds of wall time
+#: (and no more than the search's own). On the 1.0 m swing-up track most phase ones took
+#: 1-90 iterations and 0.3-12 s, but one ran more than 12 minutes in IPOPT's backtracking
+#: line search (the search's own limit was 3000 s); from there the other solve of
+#: ``infeasible_start="both"`` still runs.
+PHASE_ONE_MAX_ITER = 100
+PHASE_ONE_MAX_WALL_TIME = 60.0
 
 
 def _key(*xs) -> bytes:
@@ -620,6 +627,9 @@ class PolicySearch:
             self._phase_one_stop = _PhaseOneStop(n, self.spec.state_dim * (
                 1 + self.spec.state_dim), PHASE_ONE_MARGIN)
             opts = dict(self._ipopt_opts, iteration_callback=self._phase_one_stop)
+            opts["ipopt.max_iter"] = min(int(opts["ipopt.max_iter"]), PHASE_ONE_MAX_ITER)
+            opts["ipopt.max_wall_time"] = min(float(opts["ipopt.max_wall_time"]),
+                                              PHASE_ONE_MAX_WALL_TIME)
             self._phase_one_solver = ca.nlpsol("policy_search_phase_one", "ipopt",
                                                self._phase_one_nlp, opts)
         self._phase_one_stop.reset()

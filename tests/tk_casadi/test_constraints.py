@@ -460,3 +460,22 @@ def test_fallback_solves_again_only_when_ipopt_lost_the_starts_return():
     assert near.phase_one_iterations > 0
     np.testing.assert_array_equal(near.theta, both.theta)
     assert near.iterations == both.iterations
+
+
+def test_the_phase_one_keeps_its_own_iteration_budget(monkeypatch):
+    """The phase one stops at ``PHASE_ONE_MAX_ITER`` iterations even when the search may
+    take more (an infeasible problem: the phase one never reaches its margin)."""
+    import tk_casadi.search as search_module
+
+    bound = StateBound(0, -0.5, 0.5, risk=RISK_TOY, aggregate="none")
+    unlimited = toy_search([bound], variance_floor=1.0, max_iter=300,
+                           infeasible_start="phase_one")
+    with pytest.warns(SearchWarning):
+        free = unlimited.solve(np.array([1.0, 1.0]), np.zeros(1), np.eye(1))
+    assert free.phase_one_iterations > 3
+    monkeypatch.setattr(search_module, "PHASE_ONE_MAX_ITER", 3)
+    capped = toy_search([bound], variance_floor=1.0, max_iter=300,
+                        infeasible_start="phase_one")
+    with pytest.warns(SearchWarning):
+        res = capped.solve(np.array([1.0, 1.0]), np.zeros(1), np.eye(1))
+    assert res.phase_one_iterations == 3 and not res.feasible
