@@ -94,11 +94,27 @@ def test_an_error_in_the_parent_cancels_the_queued_jobs_instead_of_computing_the
     assert len(started) <= n["kept"] + n["lost"] + n["stopped"] <= 5
 
 
+def _interruptible() -> None:
+    """SIGINT raises KeyboardInterrupt, as in a terminal or a notebook, even when the
+    test run was started with SIGINT ignored (``nohup cmd &`` from a script: Python then
+    keeps it ignored)."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def test_sigint_to_the_parent_stops_running_jobs_and_keeps_every_finished_result(
         tmp_path, monkeypatch):
     """A notebook's interrupt: a result that finished while the parent was busy is still
     handed over; the running jobs are stopped at once, not run to their end."""
     monkeypatch.setattr(executors, "execute", fake_execute)
+    previous = signal.getsignal(signal.SIGINT)
+    _interruptible()
+    try:
+        _sigint_to_the_parent(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _sigint_to_the_parent(tmp_path) -> None:
     said: list[str] = []
     jobs = [FakeJob("a", 0.05, str(tmp_path)), FakeJob("b", 0.3, str(tmp_path))] + [
         FakeJob(f"long{i}", 20.0, str(tmp_path)) for i in range(6)]
@@ -270,7 +286,13 @@ def _start_runner(tmp_path: Path, out: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL="disable", MPLBACKEND="Agg")
     return subprocess.Popen([sys.executable, str(script), str(out)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
+
+
+def _default_sigint() -> None:
+    """In the child before it starts: SIGINT back to its default, so that the Python it
+    runs raises KeyboardInterrupt on it (an ignored SIGINT is inherited and kept)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for(cond, proc, seconds=240.0):
