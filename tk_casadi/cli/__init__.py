@@ -243,9 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"),
                    help="margin of the chance constraints (see docs/constraints.md)")
     p.add_argument("--risk-schedule", default=None, metavar="R1,R2,...",
-                   help="risks of the first controlled episodes, after which --risk holds "
-                        "(e.g. 1,1,1: the predicted mean only must keep the constraints "
-                        "while the model is young; default: --risk from the start)")
+                   help="risks of the first controlled episodes, after which --risk holds, "
+                        "for every constraint (a --constraint's own RISK included; e.g. "
+                        "1,1,1: only the predicted mean must keep the constraints while the "
+                        "model is young; default: each constraint's risk from the start)")
     p.add_argument("--infeasible-start", default=None,
                    choices=("ipopt_first", "phase_one", "both", "fallback"),
                    help="a constrained search from a start that breaks the constraints "
