@@ -51,10 +51,16 @@ from studies.cartpole_swingup import (  # noqa: E402
     learned,
     wilson_interval,
 )
+from tk_casadi.cli.common import parse_risk_schedule  # noqa: E402
 from tk_casadi.constraints import bounds_from_plant  # noqa: E402
+from tk_casadi.errors import OptionError  # noqa: E402
 from tk_casadi.learner import Learner, run_episode  # noqa: E402
 from tk_casadi.results import load_result, write_result  # noqa: E402
-from tk_casadi.search import PHASE_ONE_MAX_ITER, PHASE_ONE_MAX_WALL_TIME  # noqa: E402
+from tk_casadi.search import (  # noqa: E402
+    INFEASIBLE_STARTS,
+    PHASE_ONE_MAX_ITER,
+    PHASE_ONE_MAX_WALL_TIME,
+)
 
 ARMS = ("unconstrained", "constrained")
 EVAL_SEED = 7919
@@ -286,11 +292,9 @@ def config_from_args(args: argparse.Namespace) -> dict:
 def _risks(text: str, final: float) -> list[float]:
     """``--risk-schedule`` as a list of risks ending with ``final`` (empty: none)."""
     try:
-        risks = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"--risk-schedule expects comma-separated numbers, got {text!r}") \
-            from None
-    return risks + [final] if risks else []
+        return list(parse_risk_schedule(text, final))
+    except OptionError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -308,7 +312,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "(empty: --risk from the start)")
     ap.add_argument("--kappa", default="gaussian", choices=("gaussian", "cantelli"))
     ap.add_argument("--infeasible-start", default="both",
-                    choices=("ipopt_first", "phase_one", "both", "fallback"),
+                    choices=INFEASIBLE_STARTS,
                     help="a search from a start that breaks the constraint: IPOPT from it "
                          "and from a phase one's point, the better kept (default), or one "
                          "of the single rules (SearchOptions.infeasible_start)")

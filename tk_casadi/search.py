@@ -58,6 +58,10 @@ from tk_casadi.validation import Fields, check_covariance, check_finite
 __all__ = ["PolicySearch", "SearchOptions", "SearchResult"]
 
 
+#: the rules of ``SearchOptions.infeasible_start``
+INFEASIBLE_STARTS = ("both", "phase_one", "ipopt_first", "fallback")
+
+
 @dataclass(frozen=True)
 class SearchOptions:
     """Settings of one policy optimisation.
@@ -187,7 +191,7 @@ class SearchOptions:
         f.real("max_wall_time", "tol", "restart_scale", "stall_tolerance", above=0)
         f.real("random_start_margin", "min_improvement", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
-        f.choice("infeasible_start", ("ipopt_first", "phase_one", "both", "fallback"))
+        f.choice("infeasible_start", INFEASIBLE_STARTS)
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
                                           "constant"))
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",

@@ -140,6 +140,7 @@ def _learn_constraints(args, plant) -> tuple:
 def _risk_schedule(args, constraints) -> tuple[float, ...] | None:
     """``--risk-schedule`` as ``LearnerOptions.constraint_risk_schedule``: its risks, then
     ``--risk`` (None without the option)."""
+    from tk_casadi.cli.common import parse_risk_schedule
     from tk_casadi.errors import OptionError
 
     if args.risk_schedule is None:
@@ -147,14 +148,10 @@ def _risk_schedule(args, constraints) -> tuple[float, ...] | None:
     if not constraints:
         raise OptionError("--risk-schedule acts on constraints only; give --constraint or "
                           "--constrained")
-    try:
-        risks = [float(v) for v in args.risk_schedule.split(",") if v.strip()]
-    except ValueError:
-        raise OptionError(f"--risk-schedule expects comma-separated numbers, got "
-                          f"{args.risk_schedule!r}") from None
-    if not risks:
+    schedule = parse_risk_schedule(args.risk_schedule, args.risk)
+    if not schedule:
         raise OptionError("--risk-schedule is empty")
-    return tuple(risks) + (args.risk,)
+    return schedule
 
 
 def _cmd_learn(args) -> int:
@@ -213,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tk-casadi`` command."""
     import textwrap
 
+    from tk_casadi.search import INFEASIBLE_STARTS
+
     parser = argparse.ArgumentParser(prog="tk-casadi",
                                      description=textwrap.fill(DESCRIPTION, 79),
                                      epilog=EPILOG,
@@ -248,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
                         "1,1,1: only the predicted mean must keep the constraints while the "
                         "model is young; default: each constraint's risk from the start)")
     p.add_argument("--infeasible-start", default=None,
-                   choices=("ipopt_first", "phase_one", "both", "fallback"),
+                   choices=INFEASIBLE_STARTS,
                    help="a constrained search from a start that breaks the constraints "
                         "(SearchOptions.infeasible_start; see docs/constraints.md)")
     p.add_argument("--out", default=None,

@@ -155,6 +155,20 @@ def check_plant_params(plant: str, params: dict):
     return params_type(**params)
 
 
+def parse_risk_schedule(text: str, final: float) -> tuple[float, ...]:
+    """``--risk-schedule`` text (comma-separated risks of the first controlled episodes)
+    as ``LearnerOptions.constraint_risk_schedule``: those risks, then ``final``; empty
+    text gives ``()``. OptionError for anything but numbers."""
+    from tk_casadi.errors import OptionError
+
+    try:
+        risks = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise OptionError(f"--risk-schedule expects comma-separated numbers, got "
+                          f"{text!r}") from None
+    return (*risks, final) if risks else ()
+
+
 def parse_constraint(text: str, state_names: tuple[str, ...], risk: float = 0.05,
                      kappa: str = "gaussian"):
     """``--constraint`` text to a :class:`~tk_casadi.constraints.StateBound`.
