@@ -13,6 +13,12 @@ Errors are RMSE per state delta divided by that delta's std over the true target
 averaged over the four deltas (1 = as bad as predicting the mean). Far rows are the half of
 the chosen rows farthest from the target episode.
 
+A second table asks whether the prototypes' own variances (``Prototypes.variances``, what
+the ``tk_*_weighted`` rows give the target GP as per-row noise) say which prototypes are
+wrong: per state delta, the share of residual-reading prototypes whose error is within two
+predicted standard deviations (95 % if the variances were exact and the errors Gaussian),
+and the Spearman rank correlation between predicted std and absolute error.
+
     python studies/prototype_error_cartpole.py            # pole 1.0 kg, seeds 0-4
     python studies/prototype_error_cartpole.py --factor 3 --seeds 0
 """
@@ -25,6 +31,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
+import scipy.stats  # noqa: E402
 
 import models  # noqa: E402
 from tk_casadi.learner import run_episode, transitions  # noqa: E402
@@ -73,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     fs = fit_source_model(src.inputs, src.targets, init_log_hyp=src.log_hyp)
     k = prototype_count(src.m, plant.episode_steps)
     rows: dict[str, list[tuple[float, float]]] = {}
+    calib: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for seed in args.seeds:
         rng = np.random.default_rng(seed)
         X, U, R = run_episode(plant, rng, plant.episode_steps,
@@ -89,6 +97,13 @@ def main(argv: list[str] | None = None) -> int:
                 idx = P.source_indices
                 far = np.array([i in far_set for i in idx])
                 t = truth_all[idx]
+                if reading == "residual":
+                    err = np.abs(P.targets - t)
+                    sd = np.sqrt(P.variances)
+                    within = (err <= 2.0 * sd).mean(axis=0)
+                    rho = np.array([scipy.stats.spearmanr(sd[:, a], err[:, a]).statistic
+                                    for a in range(err.shape[1])])
+                    calib.setdefault(f"{filt} filter", []).append((within, rho))
                 for name, pred in ((f"prototypes {reading}, {filt} filter", P.targets),
                                    (f"source rows as they are, {filt} filter",
                                     src.targets[idx])):
@@ -105,6 +120,16 @@ def main(argv: list[str] | None = None) -> int:
         a = np.array(vals)
         print(f"| {name} | {a[:, 0].mean():.3f} ± {a[:, 0].std():.3f} | "
               f"{a[:, 1].mean():.3f} ± {a[:, 1].std():.3f} |")
+    names = [f"d{name}" for name in plant.state_names]
+    print("\nresidual-reading prototypes: share with |error| <= 2 predicted std; Spearman "
+          "correlation of predicted std with |error| (mean over seeds)\n")
+    print("| filter | " + " | ".join(names) + " |")
+    print("| --- | " + " | ".join("---" for _ in names) + " |")
+    for filt, vals in calib.items():
+        w = np.mean([v[0] for v in vals], axis=0)
+        r = np.mean([v[1] for v in vals], axis=0)
+        cells = " | ".join(f"{wi:.2f}, rho {ri:+.2f}" for wi, ri in zip(w, r, strict=True))
+        print(f"| {filt} | {cells} |")
     return 0
 
 

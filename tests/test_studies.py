@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -194,6 +195,15 @@ def test_prototype_error_cartpole_runs_for_one_seed():
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("| prototypes ") == 6 and "| source rows as they are" in res.stdout
+    # the calibration of the prototypes' variances: one row per filter, four deltas, each
+    # a share in [0, 1] and a rank correlation in [-1, 1]
+    calib = [line for line in res.stdout.splitlines()
+             if re.match(r"\| (naive|lazaric|all) filter \|", line)]
+    assert len(calib) == 3
+    for line in calib:
+        cells = re.findall(r"([0-9.]+), rho ([+-][0-9.]+)", line)
+        assert len(cells) == 4
+        assert all(0.0 <= float(w) <= 1.0 and -1.0 <= float(r) <= 1.0 for w, r in cells)
 
 
 @pytest.mark.parametrize("init", [[], ["--init", "autopilot", "--policy", "linear"]],

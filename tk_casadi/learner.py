@@ -67,12 +67,16 @@ class TrainingData:
     targets : (n, D) state deltas
     init_log_hyp : optional (d_z + F + 2, D) starting hyper-parameters for the fit
     n_prototypes : how many of the ``n`` rows are synthetic (prototypes)
+    row_noise : optional (n, D) extra noise variances of the rows (0 for real ones), for
+        the GP fit and posterior (``fit_gp(..., row_noise=...)``): synthetic rows that
+        carry their own uncertainty
     """
 
     inputs: np.ndarray
     targets: np.ndarray
     init_log_hyp: np.ndarray | None = None
     n_prototypes: int = 0
+    row_noise: np.ndarray | None = None
 
 
 #: ``training_set(real_inputs, real_targets, episode) -> TrainingData``
@@ -608,13 +612,15 @@ class Learner:
         """The full GP up to ``max_full_points`` training points, the sparse GP above."""
         o = self.options
         if o.max_full_points is None or len(data.inputs) <= o.max_full_points:
-            return fit_gp(data.inputs, data.targets, o.gp, init_log_hyp=init)
+            return fit_gp(data.inputs, data.targets, o.gp, init_log_hyp=init,
+                          row_noise=data.row_noise)
         inducing = o.n_inducing
         if (o.warm_start_hyperparameters and isinstance(previous, SparseGPModel)
                 and previous.n_inducing == o.n_inducing):
             inducing = np.array(previous.inducing)
         return fit_sparse_gp(data.inputs, data.targets, inducing,
-                             dataclasses.replace(o.sparse_gp, gp=o.gp), init_log_hyp=init)
+                             dataclasses.replace(o.sparse_gp, gp=o.gp), init_log_hyp=init,
+                             row_noise=data.row_noise)
 
     def _record(self, records, **kw) -> None:
         kw["success"] = episode_success(self.plant, kw["states"], self.steps)

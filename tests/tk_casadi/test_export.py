@@ -636,6 +636,26 @@ def test_run_file_round_trip_rebuilds_the_same_model(bundle, plant, tmp_path):
         ex.read_run(tmp_path / "bad.json")
 
 
+def test_run_file_round_trip_keeps_the_rows_noise(bundle, plant, tmp_path):
+    """A run whose last model weighted its rows (``tk_*_weighted``) is rebuilt with the
+    same per-row noise, hence the same posterior; without it the weights would differ."""
+    from tk_casadi.gp import GPModel
+    from tk_casadi.results import write_json_atomic
+
+    m = bundle.model
+    R = np.linspace(0.0, 0.3, m.n_points)[:, None] * np.ones((1, m.output_dim))
+    weighted = GPModel.from_data(m.inputs, m.targets, m.log_hyp, row_noise=R)
+    log = dataclasses.replace(_log(bundle), model=weighted)
+    record = ex.run_record(log, plant)
+    assert np.array_equal(record["model"]["row_noise"], R)
+    path = write_json_atomic(tmp_path / "run.json", {"theta": bundle.theta.tolist(), **record})
+    again = ex.read_run(path)
+    np.testing.assert_array_equal(again.model.row_noise, R)
+    np.testing.assert_array_equal(again.model.posterior.beta, weighted.posterior.beta)
+    assert not np.allclose(again.model.posterior.beta, m.posterior.beta)
+    assert "row_noise" not in ex.run_record(_log(bundle), plant)["model"]
+
+
 def test_a_deeply_nested_run_file_is_refused_in_one_line(tmp_path, capsys):
     from tk_casadi.cli import main
 

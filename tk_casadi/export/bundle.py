@@ -340,7 +340,8 @@ def run_record(log: LearningLog, plant: Plant) -> dict:
     """The sections ``tk-casadi learn --out`` adds to its result file for export.
 
     ``plant_info`` (:meth:`PlantInfo.to_dict`), ``model`` (the final GP's training
-    ``inputs`` (n, d), ``targets`` (n, D) and ``log_hyp`` (d+2, D)) and ``policy`` (class,
+    ``inputs`` (n, d), ``targets`` (n, D) and ``log_hyp`` (d+2, D), and ``row_noise``
+    (n, D) when its rows carry their own noise variances) and ``policy`` (class,
     sizes, action bounds); the policy parameters are the file's ``theta``. JSON numbers
     round-trip exactly, so :func:`read_run` rebuilds the very same model and actions (the
     RBF length-scale bounds of the search are not recorded: they do not change actions).
@@ -348,10 +349,12 @@ def run_record(log: LearningLog, plant: Plant) -> dict:
     if log.model is None:
         raise DataError("the run has no fitted model (no controlled episode)")
     m = log.model
-    return {"plant_info": PlantInfo.from_plant(plant).to_dict(),
-            "model": {"inputs": np.asarray(m.inputs).tolist(),
-                      "targets": np.asarray(m.targets).tolist(),
-                      "log_hyp": np.asarray(m.log_hyp).tolist()},
+    model = {"inputs": np.asarray(m.inputs).tolist(),
+             "targets": np.asarray(m.targets).tolist(),
+             "log_hyp": np.asarray(m.log_hyp).tolist()}
+    if getattr(m, "row_noise", None) is not None:
+        model["row_noise"] = np.asarray(m.row_noise).tolist()
+    return {"plant_info": PlantInfo.from_plant(plant).to_dict(), "model": model,
             "policy": _policy_record(log.policy)}
 
 
@@ -383,8 +386,9 @@ def read_run(path: str | os.PathLike) -> ExportBundle:
     X = _array(md, "inputs", f"{where}: model", ndim=2)
     Y = _array(md, "targets", f"{where}: model", ndim=2)
     H = _array(md, "log_hyp", f"{where}: model", ndim=2)
+    R = _array(md, "row_noise", f"{where}: model", ndim=2) if "row_noise" in md else None
     try:
-        model = GPModel.from_data(X, Y, H)
+        model = GPModel.from_data(X, Y, H, row_noise=R)
     except DataError as exc:
         raise DataError(f"{p}: model: {exc}") from None
     policy = _policy_from_record(rec["policy"], f"{where}: policy")

@@ -60,7 +60,7 @@ import numpy as np
 from tk_casadi.errors import FitWarning
 from tk_casadi.gp.likelihood import LMLCallback
 from tk_casadi.gp.model import FitReport, GPModel
-from tk_casadi.gp.posterior import check_training_data
+from tk_casadi.gp.posterior import check_row_noise, check_training_data
 from tk_casadi.validation import Fields
 
 __all__ = ["FitReport", "GPFitOptions", "fit_gp", "hyp_bounds", "hyp_penalty", "initial_log_hyp",
@@ -193,7 +193,7 @@ def project_hyp(h0: np.ndarray, lbx, ubx, log_snr_max: float) -> np.ndarray:
 
 
 def fit_gp(
-    inputs, targets, options: GPFitOptions | None = None, init_log_hyp=None
+    inputs, targets, options: GPFitOptions | None = None, init_log_hyp=None, row_noise=None
 ) -> GPModel:
     """Fit one SE-ARD GP per output column by maximising the penalised LML with IPOPT.
 
@@ -206,6 +206,11 @@ def fit_gp(
         Initial point (warm start, QTL transfer); PILCO's initialisation
         (:func:`initial_log_hyp`) when omitted. It is projected onto the bounds and the
         SNR constraint before use.
+    row_noise : (n, E) array_like, optional
+        Known extra noise variances per training row and output (>= 0): the LML and the
+        posterior are those of ``K + sigma^2 I + diag(row_noise[:, a])``, so a row with a
+        large entry weighs less (synthetic rows, :mod:`tk_casadi.transfer`). The model
+        keeps them (``GPModel.row_noise``).
 
     Returns
     -------
@@ -218,7 +223,8 @@ def fit_gp(
     ------
     DataError
         NaN/Inf entries (naming rows and columns), mismatched shapes, fewer than 2 points,
-        or an ``init_log_hyp`` of the wrong shape.
+        an ``init_log_hyp`` of the wrong shape, or a ``row_noise`` of the wrong shape or
+        with negative or non-finite entries.
 
     Examples
     --------
@@ -236,14 +242,16 @@ def fit_gp(
     X, Y, H0 = check_training_data(inputs, targets, init_log_hyp, min_points=2)
     n, D = X.shape
     E = Y.shape[1]
+    R = check_row_noise(row_noise, n, E)
     if H0 is None:
         H0 = initial_log_hyp(X, Y)
     rng = np.random.default_rng(opts.seed)
     if opts.max_points is not None and n > opts.max_points:
         idx = np.sort(rng.choice(n, size=opts.max_points, replace=False))
         Xf, Yf = X[idx], Y[idx]
+        Rf = None if R is None else R[idx]
     else:
-        Xf, Yf = X, Y
+        Xf, Yf, Rf = X, Y, R
     log_std_x = np.log(_safe_std(X))
     log_std_y = np.log(_safe_std(Y))
     log_snr_max = float(np.log(opts.snr_max))
@@ -284,14 +292,15 @@ def fit_gp(
     factors: list | None = [] if Xf is X else None
     obj0, obj = np.empty(E), np.empty(E)
     # one NLP for all outputs: only the callback's target column and the bounds change
-    lml_cb = LMLCallback("lml", Xf, Yf[:, 0], hessian=exact)
+    lml_cb = LMLCallback("lml", Xf, Yf[:, 0], hessian=exact,
+                         row_noise=None if Rf is None else Rf[:, 0])
     h = ca.MX.sym("h", D + 2)
     f_expr = -lml_cb(h) + hyp_penalty(h, log_std_x, opts)
     g_expr = h[D] - h[D + 1]
     solver = ca.nlpsol("gp_fit", "ipopt", {"x": h, "f": f_expr, "g": g_expr}, ipopt_opts)
     objective = ca.Function("gp_obj", [h], [f_expr])
     for a in range(E):
-        lml_cb.set_target(Yf[:, a])
+        lml_cb.set_target(Yf[:, a], None if Rf is None else Rf[:, a])
         lbx, ubx = hyp_bounds(log_std_x, float(log_std_y[a]), opts)
 
         h_init = project_hyp(H0[:, a], lbx, ubx, log_snr_max)
@@ -344,4 +353,4 @@ def fit_gp(
         n_fit_points=Xf.shape[0], seconds=time.perf_counter() - t_start,
         hessian_evaluations=tuple(n_hess),
     )
-    return GPModel(X, Y, H, fit_report=report, factors=factors)
+    return GPModel(X, Y, H, fit_report=report, factors=factors, row_noise=R)

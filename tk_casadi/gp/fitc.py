@@ -52,7 +52,7 @@ import scipy.linalg
 
 from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
-from tk_casadi.gp.posterior import check_training_data
+from tk_casadi.gp.posterior import check_row_noise, check_training_data
 from tk_casadi.validation import check_finite
 
 __all__ = [
@@ -109,7 +109,8 @@ class SparsePosterior:
     iK : (E, M, M) array, ``K_mm,a^-1 - Q_a^-1`` (``K_mm`` with ridge and jitter)
     chol_mm : (E, M, M) array, lower Cholesky factors of ``K_mm,a + (ridge + jitter_a) I``
     chol_q : (E, M, M) array, lower Cholesky factors of ``Q_a``
-    lam : (n, E) array, the FITC diagonal ``Lambda_a`` (noise + ``k_nn - Q_nn``)
+    lam : (n, E) array, the FITC diagonal ``Lambda_a`` (noise + ``k_nn - Q_nn``, + the
+        rows' extra noise variances when given)
     jitter : (E,) array, jitter added to ``K_mm`` beyond the ridge (0 when none)
     lml : (E,) array, FITC log marginal likelihood of each output
     """
@@ -145,8 +146,10 @@ def _kernels(X: np.ndarray, Z: np.ndarray, h: np.ndarray):
     return Xs, Zs, sf2, Kmm0, Kmn
 
 
-def _factor(Kmm0, Kmn, sf2: float, sn2: float, y: np.ndarray, diag_add: float):
-    """Cholesky factors and the pieces of the LML; None if ``K_mm`` is not PD."""
+def _factor(Kmm0, Kmn, sf2: float, sn2: float, y: np.ndarray, diag_add: float,
+            r: np.ndarray | None = None):
+    """Cholesky factors and the pieces of the LML; None if ``K_mm`` is not PD. ``r``: the
+    rows' extra noise variances (n,), added to the FITC diagonal, or None."""
     m = Kmm0.shape[0]
     Kmm = Kmm0.copy()
     Kmm.flat[:: m + 1] += diag_add
@@ -155,6 +158,8 @@ def _factor(Kmm0, Kmn, sf2: float, sn2: float, y: np.ndarray, diag_add: float):
         return None
     V = _tri(L, Kmn)
     lam = np.maximum(sf2 - (V * V).sum(0), 0.0) + sn2
+    if r is not None:
+        lam = lam + r
     sl = np.sqrt(lam)
     Vt = V / sl
     A = Vt @ Vt.T
@@ -200,8 +205,11 @@ class _Parts:
     y: np.ndarray
 
 
-def fitc_value(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RIDGE):
+def fitc_value(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RIDGE, row_noise=None):
     """FITC LML of one output and the pieces its gradient needs (:func:`fitc_gradient`).
+
+    ``row_noise``: optional (n,) extra noise variances of the rows, added to the FITC
+    diagonal ``Lambda`` (constants: the gradient keeps its form).
 
     Raises
     ------
@@ -215,7 +223,8 @@ def fitc_value(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RIDGE):
     D = X.shape[1]
     Xs, Zs, sf2, Kmm0, Kmn = _kernels(X, Z, h)
     sn2 = float(np.exp(2.0 * h[D + 1]))
-    out = _factor(Kmm0, Kmn, sf2, sn2, yv, ridge)
+    r = None if row_noise is None else np.asarray(row_noise, dtype=float).reshape(-1)
+    out = _factor(Kmm0, Kmn, sf2, sn2, yv, ridge, r)
     if out is None:
         raise NotPositiveDefiniteError(
             f"FITC: K_mm + {ridge:g} I is not positive definite (near-duplicate inducing "
@@ -257,7 +266,7 @@ def fitc_gradient(parts) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fitc_lml_and_gradient(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RIDGE,
-                          gradient: bool = True):
+                          gradient: bool = True, row_noise=None):
     """FITC log marginal likelihood of one output and its exact gradient.
 
     Parameters
@@ -268,6 +277,7 @@ def fitc_lml_and_gradient(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RI
     inducing : (M, D) array
     ridge : float, added to the diagonal of ``K_mm``
     gradient : bool, compute the gradient (False: ``grad_h`` and ``grad_Z`` are None)
+    row_noise : optional (n,) extra noise variances of the rows (>= 0)
 
     Returns
     -------
@@ -280,19 +290,20 @@ def fitc_lml_and_gradient(inputs, y, log_hyp_a, inducing, ridge: float = FITC_RI
     NotPositiveDefiniteError
         If ``K_mm + ridge I`` is not numerically positive definite (no jitter is added).
     """
-    lml, parts = fitc_value(inputs, y, log_hyp_a, inducing, ridge)
+    lml, parts = fitc_value(inputs, y, log_hyp_a, inducing, ridge, row_noise)
     if not gradient:
         return lml, None, None
     return (lml, *fitc_gradient(parts))
 
 
 def fitc_lml_total(inputs, targets, log_hyp, inducing, ridge: float = FITC_RIDGE,
-                   gradient: bool = True):
+                   gradient: bool = True, row_noise=None):
     """Sum over outputs of the FITC LML, with its gradient (inducing inputs shared).
 
     Parameters
     ----------
     inputs : (n, D), targets : (n, E), log_hyp : (D+2, E), inducing : (M, D)
+    row_noise : optional (n, E) extra noise variances per row and output
 
     Returns
     -------
@@ -304,11 +315,13 @@ def fitc_lml_total(inputs, targets, log_hyp, inducing, ridge: float = FITC_RIDGE
     Y = np.asarray(targets, dtype=float)
     H = np.asarray(log_hyp, dtype=float)
     Z = np.asarray(inducing, dtype=float)
+    R = check_row_noise(row_noise, X.shape[0], Y.shape[1])
     total = 0.0
     gH = np.empty_like(H) if gradient else None
     gZ = np.zeros_like(Z) if gradient else None
     for a in range(Y.shape[1]):
-        lml, gh, gz = fitc_lml_and_gradient(X, Y[:, a], H[:, a], Z, ridge, gradient)
+        lml, gh, gz = fitc_lml_and_gradient(X, Y[:, a], H[:, a], Z, ridge, gradient,
+                                            None if R is None else R[:, a])
         total += lml
         if gradient:
             gH[:, a] = gh
@@ -317,7 +330,7 @@ def fitc_lml_total(inputs, targets, log_hyp, inducing, ridge: float = FITC_RIDGE
 
 
 def sparse_posterior(inputs, targets, log_hyp, inducing, ridge: float = FITC_RIDGE,
-                     max_relative_jitter: float = 1e-2) -> SparsePosterior:
+                     max_relative_jitter: float = 1e-2, row_noise=None) -> SparsePosterior:
     """FITC weights and ``K_mm^-1 - Q^-1`` for every output, through Cholesky factors.
 
     If ``K_mm + ridge I`` is not numerically positive definite (near-duplicate inducing
@@ -329,6 +342,8 @@ def sparse_posterior(inputs, targets, log_hyp, inducing, ridge: float = FITC_RID
     ----------
     inputs : (n, D), targets : (n, E), log_hyp : (D+2, E), inducing : (M, D) with M <= n
     ridge : float, PILCO's 1e-6 by default
+    row_noise : optional (n, E) extra noise variances per row and output, added to
+        ``Lambda`` (:func:`~tk_casadi.gp.posterior.check_row_noise`)
 
     Returns
     -------
@@ -340,6 +355,7 @@ def sparse_posterior(inputs, targets, log_hyp, inducing, ridge: float = FITC_RID
     n, D = X.shape
     Z = check_inducing(inducing, D, n)
     M, E = Z.shape[0], Y.shape[1]
+    R = check_row_noise(row_noise, n, E)
     beta = np.empty((M, E))
     iK = np.empty((E, M, M))
     chol_mm = np.empty((E, M, M))
@@ -353,7 +369,8 @@ def sparse_posterior(inputs, targets, log_hyp, inducing, ridge: float = FITC_RID
         sn2 = float(np.exp(2.0 * h[D + 1]))
         extra, rel = 0.0, 1e-10
         while True:
-            out = _factor(Kmm0, Kmn, sf2, sn2, Y[:, a], ridge + extra)
+            out = _factor(Kmm0, Kmn, sf2, sn2, Y[:, a], ridge + extra,
+                          None if R is None else R[:, a])
             if out is not None:
                 break
             if rel > max_relative_jitter:

@@ -1,8 +1,11 @@
 """The log marginal likelihood of an SE-ARD GP and its exact gradient.
 
 ``L = -1/2 y^T a - sum log diag(chol) - n/2 log 2 pi`` with ``a = K^-1 y`` and
-``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)``, where ``K = K_f + sigma^2 I`` and ``h`` is one
-column of ``log_hyp`` (PILCO layout). :class:`LMLCallback` hands both to CasADi, so that
+``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)``, where ``K = K_f + sigma^2 I + diag(r)`` and ``h`` is
+one column of ``log_hyp`` (PILCO layout). ``r`` (0 unless given) is a known extra noise
+variance per training row, as for synthetic rows less certain than measured ones (a
+heteroscedastic GP with the per-row part fixed); it does not depend on ``h``, so the
+gradient keeps its form. :class:`LMLCallback` hands both to CasADi, so that
 IPOPT gets exact gradients without CasADi differentiating through a factorisation.
 
 Why a Callback and not MX AD (measured at n = 300, D = 6 on the development machine):
@@ -17,10 +20,11 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from tk_casadi.errors import NotPositiveDefiniteError
+from tk_casadi.errors import DataError, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
 from tk_casadi.gp.posterior import inverse_lower
 from tk_casadi.symbolic import ValueGradientCallback
+from tk_casadi.validation import check_finite
 
 __all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient", "lml_hessian"]
 
@@ -28,14 +32,15 @@ __all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient", "lml_hessian"]
 LOG_2PI = float(np.log(2.0 * np.pi))
 
 
-def _lml_value(X: np.ndarray, y: np.ndarray, h: np.ndarray):
-    """LML and the pieces its gradient needs: ``(lml, (L, a, Kf, Z, sn2))``."""
+def _lml_value(X: np.ndarray, y: np.ndarray, h: np.ndarray, r: np.ndarray | None = None):
+    """LML and the pieces its gradient needs: ``(lml, (L, a, Kf, Z, sn2, r))``; ``r`` the
+    per-row extra noise variances (n,) or None."""
     n, D = X.shape
     Z = scaled(X, h[:D])
     Kf = np.exp(2.0 * h[D] - 0.5 * sq_dist(Z, Z))
     sn2 = float(np.exp(2.0 * h[D + 1]))
     K = Kf.copy()
-    K.flat[:: n + 1] += sn2
+    K.flat[:: n + 1] += sn2 if r is None else sn2 + r
     L, info = scipy.linalg.lapack.dpotrf(K, lower=1, clean=1, overwrite_a=1)
     if info != 0:
         raise NotPositiveDefiniteError(
@@ -43,13 +48,13 @@ def _lml_value(X: np.ndarray, y: np.ndarray, h: np.ndarray):
         )
     a = scipy.linalg.cho_solve((L, True), y, check_finite=False)
     lml = -0.5 * float(y @ a) - float(np.log(np.diag(L)).sum()) - 0.5 * n * LOG_2PI
-    return lml, (L, a, Kf, Z, sn2)
+    return lml, (L, a, Kf, Z, sn2, r)
 
 
 def _lml_gradient(parts) -> tuple[np.ndarray, np.ndarray]:
     """``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)`` from the pieces of :func:`_lml_value`,
     and the lower triangle of ``K^-1`` it needed."""
-    L, a, Kf, Z, sn2 = parts
+    L, a, Kf, Z, sn2, _ = parts
     D = Z.shape[1]
     iK = inverse_lower(L)
     # WK = (a a^T - K^-1) * K_f (symmetric) is never formed: its row sums r and WK Z come
@@ -76,14 +81,15 @@ def _lml_hessian(parts, iK_lower: np.ndarray, grad: np.ndarray) -> np.ndarray:
     With ``W = a a^T - K^-1`` and ``K_i = dK/dh_i``,
     ``H_ij = 1/2 tr(W K_ij) - a^T K_i K^-1 K_j a + 1/2 tr(K^-1 K_i K^-1 K_j)``. For the
     SE-ARD kernel in log parameters ``K_d = K_f o S_d`` (``S_d`` the squared scaled
-    distances in dimension d), ``K_alpha = 2 K_f`` and ``K_noise = 2 sigma^2 I``; the
+    distances in dimension d), ``K_alpha = 2 K_f`` and ``K_noise = 2 sigma^2 I`` (the
+    per-row variances ``r`` are constants); the
     second derivatives are ``K_f o S_d o S_e`` less ``2 K_d`` on the diagonal,
     ``2 K_d``, ``4 K_f`` and ``4 sigma^2 I``, so ``1/2 tr(W K_ij)`` is a sum over
     ``W o K_f o S_d o S_e`` plus multiples of the gradient. The cost is dominated by the
-    D products ``K^-1 K_d`` (``K^-1 K_alpha = 2 (I - sigma^2 K^-1)`` needs none):
+    D products ``K^-1 K_d`` (``K^-1 K_alpha = 2 (I - K^-1 diag(sigma^2 + r))`` needs none):
     ``D n^3`` flops against the gradient's ``n^3 / 3``.
     """
-    L, a, Kf, Z, sn2 = parts
+    L, a, Kf, Z, sn2, r = parts
     n, D = Z.shape
     p = D + 2
     iK = iK_lower + iK_lower.T
@@ -96,7 +102,8 @@ def _lml_hessian(parts, iK_lower: np.ndarray, grad: np.ndarray) -> np.ndarray:
         np.multiply(Kf, S[d], out=KS)
         np.matmul(iK, KS, out=B[d])
         V[:, d] = KS @ a
-    B[D] = -2.0 * sn2 * iK
+    # K^-1 K_alpha = 2 K^-1 K_f = 2 (I - K^-1 diag(sigma^2 + r))
+    B[D] = -2.0 * iK * (sn2 if r is None else (sn2 + r)[None, :])
     B[D].flat[:: n + 1] += 2.0
     B[D + 1] = 2.0 * sn2 * iK
     V[:, D] = 2.0 * (Kf @ a)
@@ -115,17 +122,31 @@ def _lml_hessian(parts, iK_lower: np.ndarray, grad: np.ndarray) -> np.ndarray:
     return 0.5 * (H + H.T)
 
 
-def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
+def _row_noise_column(row_noise, n: int) -> np.ndarray | None:
+    if row_noise is None:
+        return None
+    r = np.asarray(row_noise, dtype=float).reshape(-1)
+    if r.shape != (n,):
+        raise DataError(f"row_noise must have one entry per training row ({n}), got "
+                        f"{np.shape(row_noise)}")
+    check_finite("row_noise", r)
+    if (r < 0.0).any():
+        raise DataError(f"row_noise must be >= 0 (variances), got min {r.min():.3g}")
+    return r
+
+
+def lml_and_gradient(inputs, y, log_hyp_a, row_noise=None) -> tuple[float, np.ndarray]:
     """Log marginal likelihood of one SE-ARD GP and its exact gradient.
 
     ``L = -1/2 y^T a - sum log diag(chol) - n/2 log 2 pi`` with ``a = K^-1 y`` and
-    ``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)``, where ``K = K_f + sigma^2 I``.
+    ``dL/dh = 1/2 tr((a a^T - K^-1) dK/dh)``, where ``K = K_f + sigma^2 I + diag(r)``.
 
     Parameters
     ----------
     inputs : (n, D) array
     y : (n,) array, one target column
     log_hyp_a : (D+2,) array, ``log l_1..l_D, log alpha, log sigma_noise``
+    row_noise : optional (n,) array ``r`` of extra noise variances per row (>= 0)
 
     Returns
     -------
@@ -140,17 +161,17 @@ def lml_and_gradient(inputs, y, log_hyp_a) -> tuple[float, np.ndarray]:
     X = np.asarray(inputs, dtype=float)
     yv = np.asarray(y, dtype=float).reshape(-1)
     h = np.asarray(log_hyp_a, dtype=float).reshape(-1)
-    lml, parts = _lml_value(X, yv, h)
+    lml, parts = _lml_value(X, yv, h, _row_noise_column(row_noise, X.shape[0]))
     return lml, _lml_gradient(parts)[0]
 
 
-def lml_hessian(inputs, y, log_hyp_a) -> np.ndarray:
+def lml_hessian(inputs, y, log_hyp_a, row_noise=None) -> np.ndarray:
     """The exact Hessian ``d^2 L / d log_hyp_a^2`` (D+2, D+2) of :func:`lml_and_gradient`'s
     log marginal likelihood (same arguments and errors)."""
     X = np.asarray(inputs, dtype=float)
     yv = np.asarray(y, dtype=float).reshape(-1)
     h = np.asarray(log_hyp_a, dtype=float).reshape(-1)
-    _, parts = _lml_value(X, yv, h)
+    _, parts = _lml_value(X, yv, h, _row_noise_column(row_noise, X.shape[0]))
     grad, iK = _lml_gradient(parts)
     return _lml_hessian(parts, iK, grad)
 
@@ -163,22 +184,25 @@ class LMLCallback(ValueGradientCallback):
     only, and for the gradient at the accepted point, whose factor is then reused.
     """
 
-    def __init__(self, name: str, X: np.ndarray, y: np.ndarray, *, hessian: bool = False):
+    def __init__(self, name: str, X: np.ndarray, y: np.ndarray, *, hessian: bool = False,
+                 row_noise: np.ndarray | None = None):
         ca.Callback.__init__(self)
         self._X = X
         self._lml = 0.0
         self.n_vars = X.shape[1] + 2
         self.has_hessian = bool(hessian)
-        self.set_target(y)  # the target, an empty cache and zero counts
+        self.set_target(y, row_noise)  # the target, an empty cache and zero counts
         self.construct(name, {})
 
-    def set_target(self, y: np.ndarray) -> None:
-        """Evaluate the LML of another target column from now on (same inputs), with
-        the cache and the evaluation counters reset: one NLP serves every output."""
+    def set_target(self, y: np.ndarray, row_noise: np.ndarray | None = None) -> None:
+        """Evaluate the LML of another target column (with its per-row extra noise
+        variances, if any) from now on (same inputs), with the cache and the evaluation
+        counters reset: one NLP serves every output."""
         y = np.asarray(y, dtype=float).reshape(-1)
         if y.shape != (self._X.shape[0],):
             raise ValueError(f"target must have {self._X.shape[0]} entries, got {y.shape}")
         self._y = y
+        self._r = _row_noise_column(row_noise, self._X.shape[0])
         self._key: bytes | None = None
         self._parts = None
         self._grad: np.ndarray | None = None
@@ -193,7 +217,7 @@ class LMLCallback(ValueGradientCallback):
         if key != self._key:
             self.n_value += 1
             try:
-                self._lml, self._parts = _lml_value(self._X, self._y, h)
+                self._lml, self._parts = _lml_value(self._X, self._y, h, self._r)
             except NotPositiveDefiniteError:
                 self._lml, self._parts = -np.inf, None
             self._grad = None

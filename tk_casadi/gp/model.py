@@ -17,7 +17,7 @@ import numpy as np
 from tk_casadi.errors import DataError
 from tk_casadi.gp.base import KernelExpansionGP, readonly
 from tk_casadi.gp.likelihood import LOG_2PI
-from tk_casadi.gp.posterior import Posterior, check_training_data, posterior
+from tk_casadi.gp.posterior import Posterior, check_row_noise, check_training_data, posterior
 
 __all__ = ["FitReport", "GPModel"]
 
@@ -71,6 +71,11 @@ class GPModel(KernelExpansionGP):
     fit_report : FitReport or None (None when built by :meth:`from_data`)
     posterior : Posterior, ``beta`` (n, E) and ``iK`` (E, n, n), computed on construction
         (a :class:`~tk_casadi.errors.JitterWarning` reports any jitter it needed)
+    row_noise : (n, E) extra noise variances of the training rows, or None (keyword
+        only): the posterior is that of ``K_a + sigma_a^2 I + diag(row_noise[:, a])``, a
+        heteroscedastic GP whose per-row part is known (e.g. the predictive variance of
+        synthetic rows). Prediction and moment matching use the posterior's ``beta`` and
+        ``iK``, so they need nothing else; a new point's noise is still ``sigma_a^2``.
     """
 
     inputs: np.ndarray
@@ -78,6 +83,7 @@ class GPModel(KernelExpansionGP):
     log_hyp: np.ndarray
     fit_report: FitReport | None = None
     posterior: Posterior = field(init=False, repr=False)
+    row_noise: np.ndarray | None = field(default=None, kw_only=True, repr=False)
     factors: InitVar[tuple | None] = field(default=None, kw_only=True)
     """Per-output factorisations already computed for these exact data and
     hyper-parameters (see :func:`~tk_casadi.gp.posterior.posterior`); :func:`fit_gp` passes
@@ -90,21 +96,24 @@ class GPModel(KernelExpansionGP):
         object.__setattr__(self, "inputs", readonly(X))
         object.__setattr__(self, "targets", readonly(Y))
         object.__setattr__(self, "log_hyp", readonly(H))
-        post = posterior(X, Y, H, factors=factors)
+        R = check_row_noise(self.row_noise, X.shape[0], Y.shape[1])
+        object.__setattr__(self, "row_noise", None if R is None else readonly(R))
+        post = posterior(X, Y, H, factors=factors, row_noise=R)
         for name in ("beta", "iK", "chol", "jitter"):
             getattr(post, name).setflags(write=False)
         object.__setattr__(self, "posterior", post)
         object.__setattr__(self, "_moment_fns", {})
 
     @classmethod
-    def from_data(cls, inputs, targets, log_hyp) -> GPModel:
+    def from_data(cls, inputs, targets, log_hyp, row_noise=None) -> GPModel:
         """Model with given hyper-parameters, without fitting.
 
         Parameters
         ----------
         inputs : (n, D), targets : (n, E), log_hyp : (D+2, E)
+        row_noise : optional (n, E) extra noise variances per row (see the class)
         """
-        return cls(inputs, targets, log_hyp)
+        return cls(inputs, targets, log_hyp, row_noise=row_noise)
 
     # -------------------------------------------------------------- sizes and fit info
     @property

@@ -18,7 +18,7 @@ from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import se_ard
 from tk_casadi.validation import check_finite
 
-__all__ = ["Posterior", "check_training_data", "inverse_lower", "posterior"]
+__all__ = ["Posterior", "check_row_noise", "check_training_data", "inverse_lower", "posterior"]
 
 
 def check_training_data(inputs, targets, log_hyp=None, min_points: int = 1):
@@ -64,6 +64,24 @@ def check_training_data(inputs, targets, log_hyp=None, min_points: int = 1):
     return X, Y, H
 
 
+def check_row_noise(row_noise, n: int, E: int) -> np.ndarray | None:
+    """Validate per-row extra noise variances: None, or an (n, E) array (an (n,) one is
+    read as the same variances for every output) of finite entries >= 0, as a float
+    array (None stays None)."""
+    if row_noise is None:
+        return None
+    R = np.asarray(row_noise, dtype=float)
+    if R.ndim == 1 and R.shape == (n,):
+        R = np.repeat(R[:, None], E, axis=1)
+    if R.shape != (n, E):
+        raise DataError(f"row_noise must have shape (n, E) = {(n, E)} (one extra noise "
+                        f"variance per training row and output), got {R.shape}")
+    check_finite("row_noise", R)
+    if (R < 0.0).any():
+        raise DataError(f"row_noise holds variances and must be >= 0, got min {R.min():.3g}")
+    return R
+
+
 def inverse_lower(L: np.ndarray) -> np.ndarray:
     """The lower triangle of ``K^-1`` from the lower Cholesky factor ``L`` of ``K``
     (LAPACK ``dpotri``; the strict upper triangle is that of ``L``, 0 for a cleaned one)."""
@@ -81,7 +99,8 @@ class Posterior:
 
     Attributes
     ----------
-    beta : (n, E) array, ``(K_a + sigma_a^2 I)^-1 y_a`` per output
+    beta : (n, E) array, ``(K_a + sigma_a^2 I)^-1 y_a`` per output (``+ diag(r_a)`` inside
+        the inverse when the model has per-row noise, here and below)
     iK : (E, n, n) array, ``(K_a + sigma_a^2 I)^-1``
     chol : (E, n, n) array, lower Cholesky factors of ``K_a + (sigma_a^2 + jitter_a) I``
     jitter : (E,) array, jitter that had to be added to each diagonal (0 when none)
@@ -94,8 +113,9 @@ class Posterior:
 
 
 def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2,
-              factors=None) -> Posterior:
-    """Factorise ``K_a + sigma_a^2 I`` for every output, escalating jitter if needed.
+              factors=None, row_noise=None) -> Posterior:
+    """Factorise ``K_a + sigma_a^2 I`` (``+ diag(r_a)`` with ``row_noise``) for every
+    output, escalating jitter if needed.
 
     If a Cholesky factorisation fails (near-duplicate inputs with tiny noise), jitter
     ``j = 1e-10, 1e-9, ...`` times the mean diagonal is added until it succeeds, and a
@@ -112,6 +132,9 @@ def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2,
         here by ``dpotri``). :func:`~tk_casadi.gp.fit_gp` passes its last factorisation
         of the LML, so that the kernel matrix is not formed and factorised twice. Only
         the shapes are checked.
+    row_noise : optional (n, E) extra noise variances per training row and output
+        (:func:`check_row_noise`): rows known to be less certain than the GP's noise
+        says, e.g. synthetic rows; 0 rows are ordinary ones.
 
     Returns
     -------
@@ -120,6 +143,7 @@ def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2,
     X, Y, H = check_training_data(inputs, targets, log_hyp)
     n, D = X.shape
     E = Y.shape[1]
+    R = check_row_noise(row_noise, n, E)
     if factors is not None and len(factors) != E:
         raise DataError(f"factors must have one entry per output ({E}), got {len(factors)}")
     beta = np.empty((n, E))
@@ -140,6 +164,8 @@ def posterior(inputs, targets, log_hyp, max_relative_jitter: float = 1e-2,
             beta[:, a] = b
             continue
         K = se_ard(X, X, H[:, a]) + np.exp(2.0 * H[D + 1, a]) * eye
+        if R is not None:
+            K.flat[:: n + 1] += R[:, a]
         scale = float(np.mean(np.diag(K)))
         extra = 0.0
         rel = 1e-10

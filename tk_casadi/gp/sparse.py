@@ -50,7 +50,7 @@ from tk_casadi.gp.fitc import (
     sparse_posterior,
 )
 from tk_casadi.gp.model import FitReport
-from tk_casadi.gp.posterior import check_training_data
+from tk_casadi.gp.posterior import check_row_noise, check_training_data
 from tk_casadi.symbolic import ValueGradientCallback
 from tk_casadi.validation import Fields
 
@@ -156,6 +156,8 @@ class SparseGPModel(KernelExpansionGP):
     fit_report : SparseFitReport or None (None when built by :meth:`from_data`)
     posterior : SparsePosterior, ``beta`` (M, E) and ``iK`` (E, M, M), computed on
         construction (a :class:`~tk_casadi.errors.JitterWarning` reports any jitter)
+    row_noise : (n, E) extra noise variances of the rows, added to ``Lambda``, or None
+        (keyword only; see :class:`~tk_casadi.gp.GPModel`)
 
     Examples
     --------
@@ -175,6 +177,7 @@ class SparseGPModel(KernelExpansionGP):
     ridge: float = FITC_RIDGE
     fit_report: SparseFitReport | None = None
     posterior: SparsePosterior = field(init=False, repr=False)
+    row_noise: np.ndarray | None = field(default=None, kw_only=True, repr=False)
 
     _PREDICT_NAME = "sparse_gp_predict"
     _MOMENTS_NAME = "sparse_gp_moments"
@@ -191,7 +194,9 @@ class SparseGPModel(KernelExpansionGP):
         for name, A in (("inputs", X), ("targets", Y), ("log_hyp", H), ("inducing", Z)):
             object.__setattr__(self, name, readonly(A))
         object.__setattr__(self, "ridge", ridge)
-        post = sparse_posterior(X, Y, H, Z, ridge)
+        R = check_row_noise(self.row_noise, X.shape[0], Y.shape[1])
+        object.__setattr__(self, "row_noise", None if R is None else readonly(R))
+        post = sparse_posterior(X, Y, H, Z, ridge, row_noise=R)
         for name in ("beta", "iK", "chol_mm", "chol_q", "lam", "jitter", "lml"):
             getattr(post, name).setflags(write=False)
         object.__setattr__(self, "posterior", post)
@@ -199,21 +204,22 @@ class SparseGPModel(KernelExpansionGP):
 
     @classmethod
     def from_data(cls, inputs, targets, log_hyp, inducing,
-                  ridge: float = FITC_RIDGE) -> SparseGPModel:
+                  ridge: float = FITC_RIDGE, row_noise=None) -> SparseGPModel:
         """Model with given hyper-parameters and inducing inputs, without fitting.
 
         Parameters
         ----------
         inputs : (n, D), targets : (n, E), log_hyp : (D+2, E), inducing : (M, D)
         ridge : float, PILCO's 1e-6 by default
+        row_noise : optional (n, E) extra noise variances per row
         """
-        return cls(inputs, targets, log_hyp, inducing, ridge)
+        return cls(inputs, targets, log_hyp, inducing, ridge, row_noise=row_noise)
 
     @classmethod
     def fit(cls, inputs, targets, inducing=300, options: SparseGPFitOptions | None = None,
-            init_log_hyp=None) -> SparseGPModel:
+            init_log_hyp=None, row_noise=None) -> SparseGPModel:
         """:func:`fit_sparse_gp` (inducing inputs and hyper-parameters by FITC LML)."""
-        return fit_sparse_gp(inputs, targets, inducing, options, init_log_hyp)
+        return fit_sparse_gp(inputs, targets, inducing, options, init_log_hyp, row_noise)
 
     # -------------------------------------------------------------- sizes and fit info
     @property
@@ -327,9 +333,10 @@ class _FITCObjective(ValueGradientCallback):
     are kept, so the gradient IPOPT asks for at an accepted point costs only its own part.
     """
 
-    def __init__(self, name: str, X: np.ndarray, Y: np.ndarray, M: int, ridge: float):
+    def __init__(self, name: str, X: np.ndarray, Y: np.ndarray, M: int, ridge: float,
+                 row_noise: np.ndarray | None = None):
         ca.Callback.__init__(self)
-        self._X, self._Y, self._ridge = X, Y, ridge
+        self._X, self._Y, self._ridge, self._R = X, Y, ridge, row_noise
         self._D, self._E, self._M = X.shape[1], Y.shape[1], M
         self.nz = self._E * (self._D + 2) + M * self._D
         self._key: bytes | None = None
@@ -357,7 +364,8 @@ class _FITCObjective(ValueGradientCallback):
         total, parts = 0.0, []
         try:
             for a in range(self._E):
-                lml, pa = fitc_value(self._X, self._Y[:, a], H[:, a], Z, self._ridge)
+                lml, pa = fitc_value(self._X, self._Y[:, a], H[:, a], Z, self._ridge,
+                                     None if self._R is None else self._R[:, a])
                 total += lml
                 parts.append(pa)
         except NotPositiveDefiniteError:
@@ -386,7 +394,7 @@ class _FITCObjective(ValueGradientCallback):
 
 
 def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | None = None,
-                  init_log_hyp=None) -> SparseGPModel:
+                  init_log_hyp=None, row_noise=None) -> SparseGPModel:
     """Fit a FITC sparse GP: inducing inputs and hyper-parameters by the FITC LML.
 
     Parameters
@@ -398,6 +406,9 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
     options : SparseGPFitOptions, optional
     init_log_hyp : (D+2, E) array_like, optional; without it a full GP is fitted on a
         random subset of ``options.hyp_points`` points to give the initial point
+    row_noise : (n, E) array_like, optional; known extra noise variances per row and
+        output (>= 0), added to FITC's diagonal ``Lambda`` in the fit and the posterior
+        (as :func:`~tk_casadi.gp.fit_gp`'s); the model keeps them
 
     Returns
     -------
@@ -420,6 +431,7 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
     H0 = None if H0 is None else np.array(H0, dtype=float)  # projected in place below
     n, D = X.shape
     E = Y.shape[1]
+    R = check_row_noise(row_noise, n, E)
     rng = np.random.default_rng(opts.seed)
     if isinstance(inducing, (int, np.integer)) and not isinstance(inducing, bool):
         M = int(inducing)
@@ -443,7 +455,8 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
             idx = np.arange(n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FitWarning)  # the joint fit follows
-            full = fit_gp(X[idx], Y[idx], opts.gp)
+            full = fit_gp(X[idx], Y[idx], opts.gp,
+                          row_noise=None if R is None else R[idx])
         H0, hyp_fit = np.array(full.log_hyp), full.fit_report
     init_seconds = time.perf_counter() - t_start
 
@@ -465,7 +478,7 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
     ubz = np.concatenate([ub_h.T.ravel(), np.full(M * D, np.inf) if opts.optimise_inducing
                           else Z0.ravel()])
 
-    lml = _FITCObjective("fitc_lml", X, Y, M, opts.ridge)
+    lml = _FITCObjective("fitc_lml", X, Y, M, opts.ridge, R)
     z = ca.MX.sym("z", lml.nz)
     nh = D + 2
     penalty = sum(hyp_penalty(z[a * nh:(a + 1) * nh], log_std_x, gopts) for a in range(E))
@@ -523,4 +536,4 @@ def fit_sparse_gp(inputs, targets, inducing=300, options: SparseGPFitOptions | N
         objective=f_best, kept_initial=z_best is z0, lml_evaluations=lml.n_value,
         gradient_evaluations=lml.n_grad, init_seconds=init_seconds,
         seconds=time.perf_counter() - t_start, hyp_fit=hyp_fit)
-    return SparseGPModel(X, Y, H, Z, opts.ridge, fit_report=report)
+    return SparseGPModel(X, Y, H, Z, opts.ridge, fit_report=report, row_noise=R)

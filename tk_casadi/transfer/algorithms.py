@@ -24,6 +24,9 @@ tk_all              real rows + all ``m`` source rows turned into prototypes
 tk_simple           real rows + ``max(m - n_real, 0)`` prototypes, naive filter
 tk_laza             real rows + ``max(m - n_real, 0)`` prototypes, Lazaric's filter
 tk_*_residual       as ``tk_*`` with the residual reading of Algorithm 2
+tk_*_weighted       as ``tk_*_residual``, each prototype row with its own extra noise
+                    variance (:attr:`Prototypes.variances`) in the target GP, so that a
+                    prototype far from the target data weighs less than a real row
 tk_multi_*          real rows + ``max(m - n_real, 0)`` prototypes from several sources
                     (:mod:`~tk_casadi.transfer.multi`; ``m`` the smallest source's rows),
                     Lazaric's filter, residual reading, one row per selection rule
@@ -73,9 +76,14 @@ def prototype_count(m: int, n_real: int) -> int:
     return max(int(m) - int(n_real), 0)
 
 
-def _stack(real_x, real_y, extra_x, extra_y) -> TrainingData:
+def _stack(real_x, real_y, extra_x, extra_y, extra_noise=None) -> TrainingData:
+    """Real rows first, then the extra ones; ``extra_noise`` (k, E): the extra rows' own
+    noise variances (the real rows get 0), or None for an ordinary GP."""
+    row_noise = None
+    if extra_noise is not None:
+        row_noise = np.vstack([np.zeros((len(real_x), np.shape(real_y)[1])), extra_noise])
     return TrainingData(np.vstack([real_x, extra_x]), np.vstack([real_y, extra_y]),
-                        n_prototypes=int(len(extra_x)))
+                        n_prototypes=int(len(extra_x)), row_noise=row_noise)
 
 
 class QTLSet:
@@ -125,14 +133,18 @@ class PrototypeSet:
     """Trapper Keeper (Algorithm 1): real rows plus prototypes regenerated every episode.
 
     ``f_source`` is fitted once, on the first call (from ``source_log_hyp`` when given),
-    and reused: the source data do not change within a run.
+    and reused: the source data do not change within a run. ``weighted``: the prototype
+    rows carry their :attr:`~tk_casadi.transfer.Prototypes.variances` as extra noise in
+    the target GP (a heteroscedastic fit), instead of counting as real rows.
     """
 
     def __init__(self, source_inputs, source_targets, filter: str, reading: str,
                  rng: np.random.Generator, gp_options: GPFitOptions | None = None,
-                 source_log_hyp=None, scale=None, lazaric_options: dict | None = None) -> None:
+                 source_log_hyp=None, scale=None, lazaric_options: dict | None = None,
+                 weighted: bool = False) -> None:
         self.X, self.Y = np.asarray(source_inputs, float), np.asarray(source_targets, float)
         self.filter, self.reading, self.rng = filter, reading, rng
+        self.weighted = bool(weighted)
         self.gp_options, self.scale = gp_options, scale
         self.source_log_hyp = source_log_hyp
         self.lazaric_options = lazaric_options
@@ -154,9 +166,14 @@ class PrototypeSet:
                                      rng=self.rng, gp_options=self.gp_options,
                                      reading=self.reading, f_source=self.f_source,
                                      scale=self.scale, lazaric_options=self.lazaric_options)
-        self.history.append({"episode": int(episode), "k": protos.k,
-                             "seconds": time.perf_counter() - t0})
-        return _stack(inputs, targets, protos.inputs, protos.targets)
+        entry = {"episode": int(episode), "k": protos.k, "seconds": time.perf_counter() - t0}
+        if self.weighted:
+            sd = np.sqrt(protos.variances)
+            entry["prototype_std"] = {"median": np.median(sd, axis=0).tolist(),
+                                      "max": sd.max(axis=0).tolist()}
+        self.history.append(entry)
+        return _stack(inputs, targets, protos.inputs, protos.targets,
+                      protos.variances if self.weighted else None)
 
 
 class MultiPrototypeSet:
@@ -225,6 +242,8 @@ class Algorithm:
     filter : ``"naive"``, ``"lazaric"``, ``"all"`` or None
     reading : ``"paper"``, ``"residual"`` or None
     rule : the selection rule of a ``"multi"`` row, else None
+    weighted : whether the prototype rows carry their own noise variances in the target
+        GP (``"prototypes"`` rows only)
     """
 
     name: str
@@ -234,6 +253,7 @@ class Algorithm:
     filter: str | None = None
     reading: str | None = None
     rule: str | None = None
+    weighted: bool = False
 
     @property
     def multi_source(self) -> bool:
@@ -267,7 +287,7 @@ class Algorithm:
                                      scale=scale)
         return PrototypeSet(source.inputs, source.targets, self.filter, self.reading, rng,
                             gp_options=gp_options, source_log_hyp=source.log_hyp,
-                            scale=scale)
+                            scale=scale, weighted=self.weighted)
 
 
 _ROWS = [
@@ -284,6 +304,10 @@ _ROWS = [
               "residual"),
     Algorithm("tk_laza_residual", "TK_laza (residual)", True, "prototypes", "lazaric",
               "residual"),
+    Algorithm("tk_simple_weighted", "TK_simple (weighted)", True, "prototypes", "naive",
+              "residual", weighted=True),
+    Algorithm("tk_laza_weighted", "TK_laza (weighted)", True, "prototypes", "lazaric",
+              "residual", weighted=True),
     Algorithm("tk_multi_proportional", "TK multi (proportional)", True, "multi", "lazaric",
               "residual", "proportional"),
     Algorithm("tk_multi_certainty", "TK multi (certainty)", True, "multi", "lazaric",

@@ -52,6 +52,12 @@ class Prototypes:
     f_target : GPModel fitted on the target rows
     f_tau : GPModel of the difference, or None when ``k = 0``
     filter : str, reading : str
+    variances : (k, E) how uncertain each prototype is: the latent predictive variances of
+        ``f_source`` and ``f_tau`` at its input, summed (the two models are independent
+        GPs; the prototype is the difference of their means). Under the residual reading
+        it grows to ``f_tau``'s signal variance far from the target data, where the
+        prototype is the source model alone. The ``*_weighted`` rows give them to the
+        target GP as the rows' extra noise (:class:`~tk_casadi.learner.TrainingData`).
     """
 
     inputs: np.ndarray
@@ -62,6 +68,7 @@ class Prototypes:
     f_tau: GPModel | None
     filter: str
     reading: str
+    variances: np.ndarray | None = None
 
     @property
     def k(self) -> int:
@@ -117,6 +124,13 @@ def _mean(model: GPModel, X: np.ndarray) -> np.ndarray:
     if X.shape[0] == 0:
         return np.zeros((0, model.output_dim))
     return model.predict(X)[0]
+
+
+def _mean_var(model: GPModel, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batch latent mean and variance (N, E) each (variances clipped at 0: rounding can
+    make ``alpha^2 - k^T iK k`` a hair negative at a training input)."""
+    mean, var = model.predict(X)
+    return mean, np.maximum(var, 0.0)
 
 
 def generate_prototypes(source_inputs, source_targets, target_inputs, target_targets,
@@ -189,8 +203,9 @@ def generate_prototypes(source_inputs, source_targets, target_inputs, target_tar
     if len(idx) == 0:
         return Prototypes(inputs=X_tau, targets=np.zeros((0, YS.shape[1])),
                           source_indices=idx, f_source=fs, f_target=ft, f_tau=None,
-                          filter=filter, reading=reading)
-    ms_tau = _mean(fs, X_tau)
+                          filter=filter, reading=reading,
+                          variances=np.zeros((0, YS.shape[1])))
+    ms_tau, vs_tau = _mean_var(fs, X_tau)
     if reading == "paper":
         Y_d = ms_tau - _mean(ft, X_tau)
         if len(idx) >= 2:
@@ -199,6 +214,7 @@ def generate_prototypes(source_inputs, source_targets, target_inputs, target_tar
             f_tau = GPModel.from_data(X_tau, Y_d, ft.log_hyp)
     else:
         f_tau = fit_difference_model(fs, T, YT, gp_options)
-    Y_tau = ms_tau - _mean(f_tau, X_tau)
-    return Prototypes(inputs=X_tau, targets=Y_tau, source_indices=idx, f_source=fs,
-                      f_target=ft, f_tau=f_tau, filter=filter, reading=reading)
+    mt_tau, vt_tau = _mean_var(f_tau, X_tau)
+    return Prototypes(inputs=X_tau, targets=ms_tau - mt_tau, source_indices=idx,
+                      f_source=fs, f_target=ft, f_tau=f_tau, filter=filter, reading=reading,
+                      variances=vs_tau + vt_tau)

@@ -28,13 +28,17 @@ def test_registry_names_the_paper_rows_and_the_variants():
     assert list(PAPER_ROWS) == ["pilco", "qtl", "transfer_all", "simple_filter",
                                 "lazaric_filter", "tk_all", "tk_simple", "tk_laza"]
     assert set(PAPER_ROWS) < set(ALGORITHMS)
-    assert {"tk_all_residual", "tk_simple_residual", "tk_laza_residual"} <= set(ALGORITHMS)
+    assert {"tk_all_residual", "tk_simple_residual", "tk_laza_residual",
+            "tk_simple_weighted", "tk_laza_weighted"} <= set(ALGORITHMS)
     for name, algo in ALGORITHMS.items():
         assert algo.name == name and algo.source_policy == (name != "pilco")
         if name.startswith("tk_multi_"):  # several sources: the residual reading only
             assert algo.multi_source and algo.reading == "residual" and algo.rule
+        elif name.endswith("_weighted"):  # residual reading, prototype rows weighted
+            assert algo.reading == "residual" and algo.weighted and algo.kind == "prototypes"
         elif name.startswith("tk_"):
             assert algo.reading == ("residual" if name.endswith("_residual") else "paper")
+            assert not algo.weighted
     with pytest.raises(ValueError, match="registered"):
         get_algorithm("tk_best")
 

@@ -58,6 +58,8 @@ ROWS = {
     "tk_all_residual": ("prototypes", "all", "residual", True),
     "tk_simple_residual": ("prototypes", "naive", "residual", True),
     "tk_laza_residual": ("prototypes", "lazaric", "residual", True),
+    "tk_simple_weighted": ("weighted prototypes", "naive", "residual", True),
+    "tk_laza_weighted": ("weighted prototypes", "lazaric", "residual", True),
 }
 
 
@@ -73,6 +75,7 @@ class Fit:
     targets: np.ndarray
     init_log_hyp: np.ndarray | None
     fitted_log_hyp: np.ndarray
+    row_noise: np.ndarray | None
 
 
 @pytest.fixture(scope="module")
@@ -92,11 +95,13 @@ def observe(monkeypatch, plant, source, name: str, seed: int = SEED):
     records = []
     real_fit = learner_module.fit_gp
 
-    def spy(inputs, targets, options=None, init_log_hyp=None):
-        model = real_fit(inputs, targets, options, init_log_hyp=init_log_hyp)
+    def spy(inputs, targets, options=None, init_log_hyp=None, row_noise=None):
+        model = real_fit(inputs, targets, options, init_log_hyp=init_log_hyp,
+                         row_noise=row_noise)
         fits.append(Fit(np.array(inputs), np.array(targets),
                         None if init_log_hyp is None else np.array(init_log_hyp),
-                        np.array(model.log_hyp)))
+                        np.array(model.log_hyp),
+                        None if row_noise is None else np.array(row_noise)))
         if len(fits) == EPISODES:
             raise _Enough
         return model
@@ -129,28 +134,31 @@ def farthest_rows(S, T, k, scale) -> np.ndarray:
 
 
 def expected_extra(name, source, Xr, Yr, state: dict):
-    """The rows ``name`` adds to the real rows ``(Xr, Yr)`` (``state`` carries the Lazaric
-    generator and ``f_source`` from one episode to the next, as a run does)."""
+    """The rows ``name`` adds to the real rows ``(Xr, Yr)`` and their own noise variances
+    (None: an ordinary fit) (``state`` carries the Lazaric generator and ``f_source`` from
+    one episode to the next, as a run does)."""
     kind, filt, reading, _ = ROWS[name]
     S, YS, m = source.inputs, source.targets, source.m
-    none = np.zeros((0, S.shape[1])), np.zeros((0, YS.shape[1]))
+    none = np.zeros((0, S.shape[1])), np.zeros((0, YS.shape[1])), None
     if kind == "nothing":
         return none
     if kind == "source rows":
-        return S, YS
+        return S, YS, None
     k = m if filt == "all" else max(m - len(Xr), 0)
     if k == 0:
         return none
     if kind == "filtered rows":
         idx = (farthest_rows(S, Xr, k, naive_scale(source)) if filt == "naive"
                else lazaric_filter(S, YS, Xr, Yr, k, state["rng"]))
-        return S[idx], YS[idx]
+        return S[idx], YS[idx], None
     if "f_source" not in state:  # fitted once per run, from the source's hyper-parameters
         state["f_source"] = fit_gp(S, YS, state["gp"], init_log_hyp=source.log_hyp)
     P = generate_prototypes(S, YS, Xr, Yr, None if filt == "all" else k, filter=filt,
                             rng=state["rng"], gp_options=state["gp"], reading=reading,
                             f_source=state["f_source"], scale=naive_scale(source))
-    return P.inputs, P.targets
+    if kind == "weighted prototypes":  # the prototypes' own variances, 0 for real rows
+        return P.inputs, P.targets, np.vstack([np.zeros_like(Yr), P.variances])
+    return P.inputs, P.targets, None
 
 
 def check_row(monkeypatch, plant, source, name: str, seed: int = SEED) -> None:
@@ -172,10 +180,15 @@ def check_row(monkeypatch, plant, source, name: str, seed: int = SEED) -> None:
     for t, fit in enumerate(fits):
         Xr, Yr = real_rows(plant, source, records[:t + 1])
         assert len(Xr) == (t + 1) * EPISODE_STEPS
-        Xe, Ye = expected_extra(name, source, Xr, Yr, state)
+        Xe, Ye, Re = expected_extra(name, source, Xr, Yr, state)
         np.testing.assert_array_equal(fit.inputs, np.vstack([Xr, Xe]), err_msg=f"fit {t + 1}")
         np.testing.assert_array_equal(fit.targets, np.vstack([Yr, Ye]),
                                       err_msg=f"fit {t + 1}")
+        if Re is None:
+            assert fit.row_noise is None, f"{name}: fit {t + 1} got row noise"
+        else:
+            assert fit.row_noise is not None, f"{name}: fit {t + 1} got no row noise"
+            np.testing.assert_array_equal(fit.row_noise, Re, err_msg=f"fit {t + 1}")
         synthetic.append(len(Xe))
         if name == "qtl":  # every fit starts from the source model's hyper-parameters
             np.testing.assert_array_equal(fit.init_log_hyp, source.log_hyp)
@@ -194,6 +207,7 @@ def test_rows_are_all_specified():
     for name, (_, filt, reading, source_policy) in ROWS.items():
         a = ALGORITHMS[name]
         assert (a.filter, a.reading, a.source_policy) == (filt, reading, source_policy)
+        assert a.weighted == (ROWS[name][0] == "weighted prototypes")
 
 
 @pytest.mark.parametrize("name", list(ROWS))
@@ -264,6 +278,21 @@ def _source_model_from_scratch(monkeypatch):
     monkeypatch.setattr(algorithms.PrototypeSet, "__init__", init)
 
 
+def _flat_prototype_weights(monkeypatch):
+    """The weighted hook gives every prototype the same (mean) variance, not its own."""
+    real = algorithms.PrototypeSet.__call__
+
+    def call(self, inputs, targets, episode):
+        data = real(self, inputs, targets, episode)
+        if data.row_noise is None:
+            return data
+        R = data.row_noise.copy()
+        R[len(inputs):] = R[len(inputs):].mean(axis=0)
+        return dataclasses.replace(data, row_noise=R)
+
+    monkeypatch.setattr(algorithms.PrototypeSet, "__call__", call)
+
+
 def _schedule_never_shrinks(monkeypatch):
     """The hooks keep m synthetic rows whatever the real rows (no ``m - n_real``)."""
     monkeypatch.setattr(algorithms, "prototype_count", lambda m, n_real: m)
@@ -281,6 +310,8 @@ MUTANTS = {
     "tk_all_residual": _raw_source_targets,
     "tk_simple_residual": _row("tk_simple_residual", reading="paper"),
     "tk_laza_residual": _schedule_never_shrinks,
+    "tk_simple_weighted": _row("tk_simple_weighted", weighted=False),
+    "tk_laza_weighted": _flat_prototype_weights,
 }
 
 
