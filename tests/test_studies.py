@@ -206,6 +206,22 @@ def test_prototype_error_cartpole_runs_for_one_seed():
         assert all(0.0 <= float(w) <= 1.0 and -1.0 <= float(r) <= 1.0 for w, r in cells)
 
 
+def test_target_model_error_cartpole_scores_each_row_for_one_seed():
+    cmd = [sys.executable, str(ROOT / "studies" / "target_model_error_cartpole.py"),
+           "--seeds", "0", "--rows", "pilco", "tk_simple_residual", "tk_simple_weighted"]
+    env = dict(os.environ, MUJOCO_GL="disable")
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = {m.group(1): [float(v) for v in re.findall(r"([+-]?[0-9.]+) ± ", m.group(2))]
+            for m in re.finditer(r"^\| (\w+) \| (.*) \|$", res.stdout, re.M)
+            if m.group(1) != "row"}
+    assert set(rows) == {"pilco", "tk_simple_residual", "tk_simple_weighted"}
+    assert all(len(v) == 4 for v in rows.values())
+    assert rows["pilco"][3] == 1.0  # the noise ratio of the real rows alone
+    # the weighted rows' predictive densities are finite and their errors positive
+    assert all(v[0] > 0 and np.isfinite(v[1]) for v in rows.values())
+
+
 @pytest.mark.parametrize("init", [[], ["--init", "autopilot", "--policy", "linear"]],
                          ids=["random", "autopilot-clone"])
 def test_quadcopter_pilco_quick_switches_to_the_sparse_gp_and_saves_the_source(tmp_path,
