@@ -59,7 +59,7 @@ __all__ = ["PolicySearch", "SearchOptions", "SearchResult"]
 
 
 #: the rules of ``SearchOptions.infeasible_start``
-INFEASIBLE_STARTS = ("both", "phase_one", "ipopt_first", "fallback")
+INFEASIBLE_STARTS = ("both", "phase_one", "ipopt_first", "fallback", "relax")
 
 
 @dataclass(frozen=True)
@@ -157,10 +157,14 @@ class SearchOptions:
         one, then one solve. ``"ipopt_first"``: one solve from the start, and the phase
         one with a second solve only when it saw no feasible point. ``"fallback"``: as
         ``"ipopt_first"``, and the second solve also when the first ended below the
-        start's predicted return. On the 1.0 m cart-pole track each single rule drove
-        some swing-up policies to standing still, where the saturating reward has no
-        gradient; ``"both"`` swung up in the most seeds (docs/constraints.md). Without
-        constraints it has no effect.
+        start's predicted return. ``"relax"``: IPOPT solves from the start with the
+        constraints and again without them (the return alone), and the better of the two
+        results that keeps the constraints is kept; the phase one and a third solve only
+        when neither does. On the 1.0 m cart-pole track each single rule drove some
+        swing-up policies to standing still, where the saturating reward has no gradient;
+        an unconstrained solve from such a start ended at a policy that kept the
+        constraint with a far higher return (docs/constraints.md). Without constraints it
+        has no effect.
     """
 
     max_iter: int = 60
@@ -413,6 +417,25 @@ PHASE_ONE_MAX_ITER = 100
 PHASE_ONE_MAX_WALL_TIME = 60.0
 
 
+def _combine(solves: list[_Solve], phase_one: int) -> _Solve:
+    """The best of several solves of one start (run one after another): the feasible one
+    with the highest return, else the least violating; with the counts of all of them and
+    the accumulated CPU time of the last (``cpu_time`` runs from the first one's start)."""
+    feasible = [r for r in solves if r.feasible]
+    if feasible:
+        chosen = max(feasible, key=lambda r: r.value if np.isfinite(r.value) else -np.inf)
+    else:  # the least violating; on a tie the later solve
+        chosen = solves[-1]
+        for r in reversed(solves[:-1]):
+            if r.violation < chosen.violation:
+                chosen = r
+    chosen.iterations = sum(r.iterations for r in solves)
+    chosen.evaluations = sum(r.evaluations for r in solves)
+    chosen.gradient_evaluations = sum(r.gradient_evaluations for r in solves)
+    chosen.cpu_time, chosen.phase_one_iterations = solves[-1].cpu_time, phase_one
+    return chosen
+
+
 def _key(*xs) -> bytes:
     return b"".join(np.ascontiguousarray(x).tobytes() for x in xs)
 
@@ -597,6 +620,9 @@ class PolicySearch:
         steps = step_constraints(self.constraints, rollout[1], rollout[2])
         # (J, NLP rows, per-step values) at one point: for the start and the result
         self._constraint_eval = ca.Function("constraint_values", [theta, p], [J, G, steps])
+        # infeasible_start="relax": the same return without the constraints, built on use
+        self._relaxed_parts = (theta, p, J)
+        self._relaxed_solver = None
         # phase one: the smooth maximum of the NLP rows, minimised without constraints
         self._phase_one_nlp = {"x": theta, "p": p,
                                "f": G if G.size1() == 1 else
@@ -643,6 +669,48 @@ class PolicySearch:
         if x is None:
             x = np.array(sol["x"]).reshape(-1)
         return x, iters
+
+    def _relaxed(self, x0: np.ndarray, p: np.ndarray, cpu0: float) -> _Solve:
+        """IPOPT on the return alone (the constraints dropped) from ``x0``, with the
+        search's settings and stall rule; the result's ``feasible`` and ``violation`` say
+        whether its best iterate happens to keep the constraints."""
+        o = self.options
+        if self._relaxed_solver is None:
+            theta, pp, J = self._relaxed_parts
+            f = -J
+            if o.value_with_gradient and o.hessian == "limited-memory":
+                g = ca.gradient(-J, ca.vertcat(theta, pp))
+                self._relaxed_sweep = _SharedSweep(
+                    ca.Function("minus_objective", [theta, pp], [-J]),
+                    ca.Function("minus_objective_grad", [theta, pp], [-J, g]))
+                f = self._relaxed_sweep(theta, pp)
+            self._relaxed_recorder = _BestIterate(self.policy.n_params, 0,
+                                                  self.spec.state_dim * (
+                                                      1 + self.spec.state_dim),
+                                                  o.stall_iterations, o.stall_tolerance)
+            opts = dict(self._ipopt_opts, iteration_callback=self._relaxed_recorder)
+            self._relaxed_solver = ca.nlpsol("policy_search_relaxed", "ipopt",
+                                             {"x": theta, "p": pp, "f": f}, opts)
+        rec = self._relaxed_recorder
+        rec.reset()
+        solver = self._relaxed_solver
+        sol = solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        stats = solver.stats()
+        x, f = np.array(sol["x"]).reshape(-1), float(sol["f"])
+        if rec.best_x is not None and not (np.isfinite(f) and f <= rec.best_f):
+            x, f = rec.best_x, rec.best_f
+        feasible, violation = self._feasibility(x, p)
+        status = stats.get("return_status", "unknown")
+        success = bool(stats.get("success"))
+        if rec.stalled and status == "User_Requested_Stop":
+            status, success = "Stalled", True
+        return _Solve(theta=x, value=-f, status=f"{status} (constraints relaxed)",
+                      success=success and feasible,
+                      iterations=int(stats.get("iter_count", 0)),
+                      evaluations=int(stats.get("n_call_nlp_f", 0)),
+                      gradient_evaluations=int(stats.get("n_call_nlp_grad_f", 0)),
+                      trace=-np.array(rec.trace), cpu_time=time.process_time() - cpu0,
+                      feasible=feasible, violation=violation)
 
     def _feasibility(self, theta: np.ndarray, p: np.ndarray) -> tuple[bool, float]:
         """(feasible, largest NLP row) at ``theta``; (True, NaN) without constraints."""
@@ -691,6 +759,8 @@ class PolicySearch:
         # IPOPT from the infeasible start (its filter line search and restoration phase
         # stay near the start's return) ...
         first = self._ipopt(x0, p, cpu0)
+        if mode == "relax":
+            return self._relax(first, x0, p, cpu0)
         if first.feasible and mode == "ipopt_first":
             return first
         if mode == "fallback" and first.feasible:
@@ -702,17 +772,18 @@ class PolicySearch:
         # always ("both"): the better feasible result of the two
         x1, phase_one = self._phase_one(x0, p)
         second = self._ipopt(x1, p, cpu0, phase_one)
-        if first.feasible and second.feasible:
-            chosen = first if first.value >= second.value else second
-        elif first.feasible or second.feasible:
-            chosen = first if first.feasible else second
-        else:
-            chosen = first if first.violation < second.violation else second
-        chosen.iterations = first.iterations + second.iterations
-        chosen.evaluations = first.evaluations + second.evaluations
-        chosen.gradient_evaluations = first.gradient_evaluations + second.gradient_evaluations
-        chosen.cpu_time, chosen.phase_one_iterations = second.cpu_time, phase_one
-        return chosen
+        return _combine([first, second], phase_one)
+
+    def _relax(self, first: _Solve, x0: np.ndarray, p: np.ndarray, cpu0: float) -> _Solve:
+        """``infeasible_start="relax"`` after the constrained solve ``first`` from ``x0``:
+        the unconstrained solve from ``x0`` too, and the phase one with a third solve only
+        when neither ended feasible."""
+        solves = [first, self._relaxed(x0, p, cpu0)]
+        phase_one = 0
+        if not any(r.feasible for r in solves):
+            x1, phase_one = self._phase_one(x0, p)
+            solves.append(self._ipopt(x1, p, cpu0, phase_one))
+        return _combine(solves, phase_one)
 
     def _ipopt(self, x0: np.ndarray, p: np.ndarray, cpu0: float, phase_one: int = 0) -> _Solve:
         """One IPOPT solve of the search's NLP from ``x0``; ``cpu0`` is the process time at

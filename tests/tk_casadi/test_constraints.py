@@ -23,6 +23,7 @@ optimum is compared at 1e-6.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -303,7 +304,7 @@ def projection_optimum(u: float, k: float) -> np.ndarray:
     return c - (c @ n - u) / (n @ n) * n
 
 
-@pytest.mark.parametrize("mode", ["ipopt_first", "phase_one", "both", "fallback"])
+@pytest.mark.parametrize("mode", ["ipopt_first", "phase_one", "both", "fallback", "relax"])
 @pytest.mark.parametrize("start", [(0.0, 0.2), (0.0, 1.0)], ids=["feasible", "infeasible"])
 def test_closed_form_constrained_optimum(start, mode):
     bound = StateBound(0, upper=1.0, risk=RISK_TOY, aggregate="none")
@@ -320,8 +321,10 @@ def test_closed_form_constrained_optimum(start, mode):
     assert res.constraint_violation == pytest.approx(0.0, abs=1e-6)  # active at the optimum
     # IPOPT reaches this optimum from the infeasible start on its own: the phase one runs
     # from an infeasible start unless the rule is to try IPOPT alone first (and from this
-    # start the optimum is below the start's return, so "fallback" runs it too)
-    assert (res.phase_one_iterations > 0) == (not start_feasible and mode != "ipopt_first")
+    # start the optimum is below the start's return, so "fallback" runs it too), or to
+    # relax the constraints, which runs it only when neither solve ended feasible
+    assert (res.phase_one_iterations > 0) == (not start_feasible
+                                              and mode not in ("ipopt_first", "relax"))
 
 
 def test_ipopt_first_falls_back_to_the_phase_one_when_it_finds_no_feasible_point():
@@ -460,6 +463,78 @@ def test_fallback_solves_again_only_when_ipopt_lost_the_starts_return():
     assert near.phase_one_iterations > 0
     np.testing.assert_array_equal(near.theta, both.theta)
     assert near.iterations == both.iterations
+
+
+def test_relax_keeps_the_unconstrained_optimum_when_it_keeps_the_constraints():
+    """Bound 10: the unconstrained optimum (2, 3) keeps it (a + 1.645 b = 6.9), the start
+    (20, 3) does not. ``"relax"`` returns (2, 3), with the iterations of both solves and
+    no phase one; from a feasible start it is one ordinary solve."""
+    bound = StateBound(0, upper=10.0, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound], infeasible_start="relax")
+    res = search.solve(np.array([20.0, 3.0]), np.zeros(1), np.eye(1))
+    np.testing.assert_allclose(res.theta, [2.0, 3.0], atol=1e-6)
+    assert res.feasible and res.success and res.phase_one_iterations == 0
+    alone = toy_search([bound], infeasible_start="relax")
+    first = alone._ipopt(np.array([20.0, 3.0]), alone._p(np.zeros(1), np.eye(1)), 0.0)
+    relaxed = alone._relaxed(np.array([20.0, 3.0]), alone._p(np.zeros(1), np.eye(1)), 0.0)
+    assert relaxed.feasible and "relaxed" in relaxed.status
+    assert res.iterations == first.iterations + relaxed.iterations
+    # from a feasible start the rule does nothing: the same single solve as "both"
+    res2 = toy_search([bound], infeasible_start="relax").solve(np.array([0.0, 0.2]),
+                                                               np.zeros(1), np.eye(1))
+    ref = toy_search([bound], infeasible_start="both").solve(np.array([0.0, 0.2]),
+                                                             np.zeros(1), np.eye(1))
+    np.testing.assert_array_equal(res2.theta, ref.theta)
+    assert res2.iterations == ref.iterations and "relaxed" not in res2.status
+
+
+def test_relax_prefers_a_feasible_unconstrained_result_over_a_poorer_constrained_one(
+        monkeypatch):
+    """The defect ``"relax"`` answers: the constrained solve from an infeasible start ends
+    feasible but poor (as on the 1.0 m track: a still cart), while the unconstrained solve
+    from the same start ends at a better point that keeps the constraints. Simulated by a
+    constrained solve stopped after one iteration; the relaxed one is kept, and a relaxed
+    result that breaks the constraints never is."""
+    bound = StateBound(0, upper=10.0, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound], infeasible_start="relax")
+    p = search._p(np.zeros(1), np.eye(1))
+    real_ipopt = search._ipopt
+
+    def poor(x0, pp, cpu0, phase_one=0):
+        r = real_ipopt(x0, pp, cpu0, phase_one)
+        return dataclasses.replace(r, theta=np.array([0.0, 0.0]), value=-13.0, feasible=True)
+
+    monkeypatch.setattr(search, "_ipopt", poor)
+    res = search.solve(np.array([20.0, 3.0]), np.zeros(1), np.eye(1))
+    np.testing.assert_allclose(res.theta, [2.0, 3.0], atol=1e-6)
+    real_relaxed = search._relaxed
+
+    def breaking(x0, pp, cpu0):
+        r = real_relaxed(x0, pp, cpu0)
+        return dataclasses.replace(r, value=100.0, feasible=False, violation=1.0)
+
+    monkeypatch.setattr(search, "_relaxed", breaking)
+    res = search.solve(np.array([20.0, 3.0]), np.zeros(1), np.eye(1))
+    np.testing.assert_array_equal(res.theta, [0.0, 0.0])
+    assert res.feasible and search._feasibility(res.theta, p)[0]
+
+
+def test_relax_runs_the_phase_one_and_a_third_solve_when_neither_is_feasible():
+    """|x| <= 0.5 with variance >= 1 has no feasible point: the constrained solve, the
+    relaxed one and the solve after the phase one all end infeasible; the least violating
+    of the three is returned, with the iterations of all three."""
+    bound = StateBound(0, -0.5, 0.5, risk=RISK_TOY, aggregate="none")
+    search = toy_search([bound], variance_floor=1.0, max_iter=20, infeasible_start="relax")
+    with pytest.warns(SearchWarning, match="no policy that keeps the chance constraints"):
+        res = search.solve(np.array([1.0, 1.0]), np.zeros(1), np.eye(1))
+    assert not res.feasible and res.phase_one_iterations > 0
+    one = toy_search([bound], variance_floor=1.0, max_iter=20, infeasible_start="relax")
+    p = one._p(np.zeros(1), np.eye(1))
+    first = one._ipopt(np.array([1.0, 1.0]), p, 0.0)
+    relaxed = one._relaxed(np.array([1.0, 1.0]), p, 0.0)
+    assert not first.feasible and not relaxed.feasible
+    assert res.iterations > first.iterations + relaxed.iterations  # and the third solve
+    assert res.constraint_violation <= min(first.violation, relaxed.violation) + 1e-9
 
 
 def test_the_phase_one_keeps_its_own_iteration_budget(monkeypatch):
