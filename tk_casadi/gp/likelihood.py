@@ -20,11 +20,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from tk_casadi.errors import DataError, NotPositiveDefiniteError
+from tk_casadi.errors import NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
-from tk_casadi.gp.posterior import inverse_lower
+from tk_casadi.gp.posterior import check_row_noise, inverse_lower
 from tk_casadi.symbolic import ValueGradientCallback
-from tk_casadi.validation import check_finite
 
 __all__ = ["LOG_2PI", "LMLCallback", "lml_and_gradient", "lml_hessian"]
 
@@ -123,16 +122,9 @@ def _lml_hessian(parts, iK_lower: np.ndarray, grad: np.ndarray) -> np.ndarray:
 
 
 def _row_noise_column(row_noise, n: int) -> np.ndarray | None:
-    if row_noise is None:
-        return None
-    r = np.asarray(row_noise, dtype=float).reshape(-1)
-    if r.shape != (n,):
-        raise DataError(f"row_noise must have one entry per training row ({n}), got "
-                        f"{np.shape(row_noise)}")
-    check_finite("row_noise", r)
-    if (r < 0.0).any():
-        raise DataError(f"row_noise must be >= 0 (variances), got min {r.min():.3g}")
-    return r
+    """One output's per-row noise variances (n,), checked as the models check theirs."""
+    R = check_row_noise(None if row_noise is None else np.reshape(row_noise, -1), n, 1)
+    return None if R is None else R[:, 0]
 
 
 def lml_and_gradient(inputs, y, log_hyp_a, row_noise=None) -> tuple[float, np.ndarray]:
