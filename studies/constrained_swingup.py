@@ -204,6 +204,18 @@ def _newcombe(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
         d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
 
 
+def _seed_paired(results: dict[str, list[dict]], key: str) -> tuple[float, float, float, int]:
+    """Constrained minus unconstrained rate of evaluation ``key`` per seed, over the seeds
+    both arms hold: mean, 95 % t-interval (NaN for one seed) and the number of seeds."""
+    def rates(arm):
+        return {r["seed"]: float(np.mean(r["evaluation"][key])) for r in results.get(arm, [])}
+    con, unc = rates("constrained"), rates("unconstrained")
+    seeds = sorted(set(con) & set(unc))
+    if not seeds:
+        return float("nan"), float("nan"), float("nan"), 0
+    return (*_t_interval([con[s] - unc[s] for s in seeds]), len(seeds))
+
+
 def summarise(results: dict[str, list[dict]], cfg: dict) -> str:
     """Per-seed table and the pooled rates, rewards and search times of both arms."""
     n_trials = cfg["eval_trials"]
@@ -257,12 +269,16 @@ def summarise(results: dict[str, list[dict]], cfg: dict) -> str:
         rng = np.random.default_rng(0)
         boots = [rng.choice(cc, cc.size).mean() / rng.choice(cu, cu.size).mean()
                  for _ in range(2000)]
+        paired = _seed_paired(results, "learned")
         lines += [
             f"track violations, constrained minus unconstrained: {dv:+.1%} (Newcombe 95 % "
             f"{lov:+.1%} to {hiv:+.1%})",
             f"swing-up success, constrained minus unconstrained: {d:+.1%} (Newcombe 95 % "
             f"{lo:+.1%} to {hi:+.1%}; pooled episodes, so the interval ignores the "
             f"clustering by seed)",
+            f"swing-up success paired by seed ({paired[3]} seeds in both arms): mean "
+            f"difference {paired[0]:+.1%} (95 % t-interval over seeds {paired[1]:+.1%} to "
+            f"{paired[2]:+.1%}; the seed is the unit, its 50 evaluations share one policy)",
             f"search CPU, constrained / unconstrained: {cc.mean() / cu.mean():.2f} (ratio of "
             f"means; bootstrap 95 % {np.quantile(boots, 0.025):.2f}-"
             f"{np.quantile(boots, 0.975):.2f}); ratio of medians "

@@ -451,3 +451,24 @@ def test_search_settings_check_pairs_runs_by_their_first_episode(tmp_path, capsy
     (new / "runs" / "x2" / "pilco_seed0.json").write_text(json.dumps(bad))
     with pytest.raises(SystemExit, match="does not match its hash"):
         main(["--new", str(new), "--old", str(old)])
+
+
+def test_constrained_swingup_pairs_the_success_rates_by_seed():
+    """The seed-paired difference uses only the seeds both arms hold, one rate per seed
+    (its evaluations share one policy), and a Student-t interval over those differences."""
+    from scipy import stats
+
+    from studies.constrained_swingup import _seed_paired
+
+    def rec(seed, learned):
+        return {"seed": seed, "evaluation": {"learned": learned}}
+
+    results = {"constrained": [rec(0, [1, 1, 1, 1]), rec(1, [0, 0, 0, 1]), rec(2, [1, 1, 0, 0]),
+                               rec(5, [0, 0, 0, 0])],
+               "unconstrained": [rec(0, [1, 1, 0, 0]), rec(1, [1, 1, 1, 1]), rec(2, [1, 1, 1, 0])]}
+    mean, lo, hi, n = _seed_paired(results, "learned")
+    d = np.array([0.5, -0.75, -0.25])                 # seed 5 has no unconstrained twin
+    half = stats.t.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)
+    assert n == 3
+    np.testing.assert_allclose([mean, lo, hi], [d.mean(), d.mean() - half, d.mean() + half])
+    assert _seed_paired({"constrained": results["constrained"]}, "learned")[3] == 0
