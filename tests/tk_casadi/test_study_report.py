@@ -365,3 +365,65 @@ def test_table_marks_only_established_paired_differences(tmp_path):
     assert cells["QTL"][0] == "0.00 ± 0.00 (< PILCO)"
     assert cells["QTL"][3] == "0/6 (0.00-0.39)" and cells["PILCO"][0] == "6.00 ± 0.00"
     assert "(> PILCO), (< PILCO) after R" in (tmp_path / "report.md").read_text()
+
+
+# ------------------------------------------------------------- several sources against one
+def _multi_result(tmp_path, R_by_row):
+    """The multi-source study's configuration with hand-set totals: each run's rewards are
+    ``[R]`` plus zeros, so its R (the sum) is the given number."""
+    from tk_casadi.study.catalog import multi_source
+
+    cfg = multi_source(quick=True).select(seeds=range(7), targets=["pole1.5"])
+    res = StudyResult(config=cfg, out=tmp_path)
+    res.runs = {("pole1.5", a, s): _run(a, s, [r, 0, 0], [F, F, F])
+                for a, Rs in R_by_row.items() for s, r in enumerate(Rs) if r is not None}
+    return res
+
+
+def test_multi_source_rows_against_the_single_sources_are_the_hand_computed_ones(tmp_path):
+    from tk_casadi.study.report import multi_source_comparisons
+
+    single = {"tk_laza_residual_0.25kg": [10, 12, 8, 9, 11, 10, 9],
+              "tk_laza_residual_0.5kg": [20, 18, 22, 20, 21, 19, 20],
+              "tk_laza_residual_1.0kg": [30, 35, 25, 31, 29, 30, 28]}
+    multi = [32, 33, 27, 30, 34, 31, 29]
+    fewer = [31, 30, 26, 30, 30, None, 29]  # seed 5 missing: paired on the other six
+    rows = {"pilco": [5] * 7, **single, "tk_multi_best_fit": multi,
+            "tk_multi_best_fit_without_0.25kg": fewer,
+            # a row with a single-source run missing on seed 2 drops that seed everywhere
+            "tk_multi_certainty": [40] * 7}
+    res = _multi_result(tmp_path, rows)
+    del res.runs[("pole1.5", "tk_laza_residual_0.5kg", 2)]
+    c = multi_source_comparisons(res)
+    z = c[("pole1.5", "tk_multi_best_fit")]
+    keep = [0, 1, 3, 4, 5, 6]   # 6 seeds: the sign-flip test can reach p < 0.05
+    assert z["seeds"] == keep
+    assert z["best_single"] == "tk_laza_residual_1.0kg"
+    np.testing.assert_allclose(z["vs_best_single"].diffs,
+                               [multi[s] - single["tk_laza_residual_1.0kg"][s] for s in keep])
+    avg = [np.mean([v[s] for v in single.values()]) for s in keep]
+    np.testing.assert_allclose(z["vs_average_single"].diffs,
+                               [multi[s] - a for s, a in zip(keep, avg, strict=True)])
+    assert z["vs_average_single"].established and z["vs_average_single"].mean > 0
+    # the rule on a subset of its sources: paired on the seeds both rows have
+    (name, d), = z["vs_fewer_sources"].items()
+    assert name == "tk_multi_best_fit_without_0.25kg"
+    assert d.diffs == tuple(float(multi[s] - fewer[s]) for s in (0, 1, 2, 3, 4, 6))
+    # another rule is not "the same rule with fewer sources"
+    assert c[("pole1.5", "tk_multi_certainty")]["vs_fewer_sources"] == {}
+    assert ("pole1.5", "tk_multi_best_fit_without_0.25kg") in c
+    write_outputs(res, LearnerOptions())
+    text = (tmp_path / "multi_source.csv").read_text().splitlines()
+    assert text[0].startswith("target,row,against,seeds,mean_diff")
+    assert any(line.startswith("pole1.5,tk_multi_best_fit,best single source in hindsight "
+                               "(tk_laza_residual_1.0kg),6,") for line in text)
+    assert "## Several sources against one" in (tmp_path / "report.md").read_text()
+
+
+def test_a_study_without_multi_source_rows_writes_no_multi_source_file(result, tmp_path):
+    from tk_casadi.study.report import multi_source_comparisons
+
+    assert multi_source_comparisons(result) == {}
+    write_outputs(result, LearnerOptions())
+    assert not (tmp_path / "multi_source.csv").exists()
+    assert "Several sources" not in (tmp_path / "report.md").read_text()

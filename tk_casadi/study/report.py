@@ -19,6 +19,9 @@
   initial states); ``paired_summary.csv``: per target, row and measure (R, L) the mean
   paired difference to PILCO, its 95 % percentile bootstrap interval, the exact sign-flip
   p-value and the verdict (:class:`PairedDifference`);
+* ``multi_source.csv`` (a study with multi-source rows): each multi-source row's R
+  against the best single-source row in hindsight, the average single source and the same
+  rule on fewer sources, paired by seed (:func:`multi_source_comparisons`);
 * ``curves.png``: per target, the mean reward per episode of each algorithm (top) and its
   standard deviation over the seeds (bottom), like the paper's Figures 2-4;
 * ``report.md``: every setting, our table, the paper's, both side by side per target, the
@@ -46,7 +49,7 @@ from tk_casadi.transfer.report import MARK, MEASURES_NOTE
 
 __all__ = ["BASELINE", "Cell", "ESTABLISHED_NOTE", "LearnedCell", "PairedDifference",
            "PairedSeed", "best_cells", "censored_L", "established_mark", "markdown_table",
-           "paired_seeds", "paired_summary", "paper_table", "read_table_csv", "side_by_side",
+           "multi_source_comparisons", "paired_seeds", "paired_summary", "paper_table", "read_table_csv", "side_by_side",
            "summarise", "write_outputs"]
 
 
@@ -348,6 +351,106 @@ def paired_summary(result, pairs: list[PairedSeed] | None = None) -> dict:
                             sum(p.learned_base and not p.learned for p in lk),
                             sum(not (p.learned or p.learned_base) for p in lk))}
     return out
+
+
+def _source_rows(config) -> tuple[list[str], list[str]]:
+    """The single-source Trapper Keeper rows and the multi-source rows of a study with
+    :attr:`~tk_casadi.study.config.StudyConfig.rows` (both empty without them)."""
+    names = set(config.algorithms)
+    single = [r.name for r in config.rows if r.name in names and r.algorithm != BASELINE
+              and len(r.sources) == 1]
+    multi = [r.name for r in config.rows if r.name in names and len(r.sources) > 1]
+    return single, multi
+
+
+def multi_source_comparisons(result) -> dict:
+    """Each multi-source row against the single-source rows, seed by seed, per target.
+
+    ``{(target, row): {"seeds": [...], "single_means": {single row: mean R},
+    "best_single": name, "vs_best_single": PairedDifference, "vs_average_single":
+    PairedDifference, "vs_fewer_sources": {other multi row: PairedDifference}}}``.
+
+    Seeds: those where the row and *every* single-source row have a run with the same
+    number of episodes. The best single source is chosen in hindsight, per target: the
+    single-source row with the highest mean R over those seeds. The average single source
+    is, per seed, the mean R of the single-source rows. ``vs_fewer_sources`` pairs the
+    row with every multi-source row of the same algorithm on a strict subset of its
+    sources (row − that row: what adding the other sources does), on the seeds both
+    have. Empty for a study without multi-source rows.
+    """
+    cfg = result.config
+    single, multi = _source_rows(cfg)
+    out: dict = {}
+    if not single or not multi:
+        return out
+    for t in cfg.targets:
+        def run(a, s):
+            return result.runs.get((t.name, a, s))
+
+        for m in multi:
+            seeds = [s for s in cfg.seeds if run(m, s) is not None and all(
+                run(a, s) is not None and len(run(a, s).rewards) == len(run(m, s).rewards)
+                for a in single)]
+            if not seeds:
+                continue
+            R = {a: np.array([run(a, s).rpt.R for s in seeds], dtype=float)
+                 for a in [m, *single]}
+            means = {a: float(R[a].mean()) for a in single}
+            best = max(single, key=lambda a: means[a])
+            row = cfg.row(m)
+            fewer = {}
+            for o in multi:
+                other = cfg.row(o)
+                if o == m or other.algorithm != row.algorithm or not (
+                        set(other.sources) < set(row.sources)):
+                    continue
+                both = [s for s in cfg.seeds if run(m, s) is not None and run(o, s)
+                        is not None and len(run(o, s).rewards) == len(run(m, s).rewards)]
+                fewer[o] = PairedDifference.of("R", [run(m, s).rpt.R for s in both],
+                                               [run(o, s).rpt.R for s in both])
+            out[(t.name, m)] = {
+                "seeds": seeds, "single_means": means, "best_single": best,
+                "vs_best_single": PairedDifference.of("R", R[m], R[best]),
+                "vs_average_single": PairedDifference.of(
+                    "R", R[m], np.mean([R[a] for a in single], axis=0)),
+                "vs_fewer_sources": fewer}
+    return out
+
+
+def multi_source_csv(comparisons: dict) -> str:
+    """One row per (target, multi-source row, comparison): the mean R difference, its
+    interval, p and the verdict (empty numbers: too few seeds)."""
+    rows = [["target", "row", "against", "seeds", "mean_diff", "low", "high", "p",
+             "established", "verdict"]]
+    for (t, m), c in comparisons.items():
+        items = [(f"best single source in hindsight ({c['best_single']})",
+                  c["vs_best_single"]), ("average single source", c["vs_average_single"])]
+        items += [(o, d) for o, d in c["vs_fewer_sources"].items()]
+        for against, d in items:
+            rows.append([t, m, against, d.n] + ["" if v is None else repr(v)
+                                                for v in (d.mean, d.low, d.high, d.p)]
+                        + [int(d.established), d.verdict()])
+    return _csv_text(rows)
+
+
+def multi_source_tables(result, comparisons: dict, target) -> list[str]:
+    """Markdown for one target: every multi-source row against the best single source in
+    hindsight, the average single source and its own rows with fewer sources."""
+    mine = {m: c for (t, m), c in comparisons.items() if t == target.name}
+    if not mine:
+        return ["No multi-source row has a seed beside every single-source row here."]
+    lines = ["| Multi-source row | seeds | R − best single source (in hindsight) | "
+             "R − average single source | R − the same rule with fewer sources |",
+             "| --- | --- | --- | --- | --- |"]
+    for m, c in mine.items():
+        fewer = "; ".join(f"− {o}: {d.text(1)}" for o, d in c["vs_fewer_sources"].items())
+        lines.append(f"| {_label(m)} | {len(c['seeds'])} | {c['best_single']}: "
+                     f"{c['vs_best_single'].text(1)} | {c['vs_average_single'].text(1)} | "
+                     f"{fewer or '-'} |")
+    first = next(iter(mine.values()))
+    lines += ["", "Mean R of the single-source rows on those seeds: " + ", ".join(
+        f"{a} {v:.1f}" for a, v in first["single_means"].items()) + "."]
+    return lines
 
 
 def _L_text(value: int | None, learned: bool, known: bool) -> str:
@@ -726,8 +829,9 @@ def _success_lines(result) -> list[str]:
 
 def write_outputs(result, opts) -> dict:
     """Write ``table.md``, ``table.csv``, ``runs.csv``, ``paired.csv`` and
-    ``paired_summary.csv`` (if the study has PILCO and another row), ``curves.png`` and
-    ``report.md`` into the study folder; return their paths by name."""
+    ``paired_summary.csv`` (if the study has PILCO and another row), ``multi_source.csv``
+    (if it has multi-source and single-source rows), ``curves.png`` and ``report.md`` into
+    the study folder; return their paths by name."""
     out = Path(result.out)
     cfg = result.config
     stats = summarise(result)
@@ -740,6 +844,9 @@ def write_outputs(result, opts) -> dict:
     if BASELINE in cfg.algorithms and len(cfg.algorithms) > 1:
         texts += [("paired.csv", paired_csv(result, pairs)),
                   ("paired_summary.csv", paired_summary_csv(result, paired))]
+    several = multi_source_comparisons(result)
+    if several:
+        texts.append(("multi_source.csv", multi_source_csv(several)))
     for name, text in texts:
         _write_text(out / name, text)
         files[name.replace(".", "_")] = out / name
@@ -777,6 +884,17 @@ def write_outputs(result, opts) -> dict:
         lines += _paired_method(paired) + [""]
         for t in cfg.targets:
             lines += [f"### {t.label}", ""] + paired_tables(result, paired, pairs, t) + [""]
+    if several:
+        lines += ["## Several sources against one", "",
+                  "Each multi-source row, seed by seed, against the single-source rows on the "
+                  "seeds where all of them have a run: the best single source is the "
+                  "single-source row with the highest mean R there, chosen in hindsight "
+                  "(per target); the average single source is, per seed, the mean R of the "
+                  "single-source rows; the last column pairs the row with the same rule on "
+                  "a strict subset of its sources (row − that row: what the sources it adds "
+                  "do). Intervals and tests as in the paired comparison above.", ""]
+        for t in cfg.targets:
+            lines += [f"### {t.label}", ""] + multi_source_tables(result, several, t) + [""]
     if curves is not None:
         lines += ["## Learning curves", "",
                   "Mean reward per target episode (top) and its standard deviation over "
