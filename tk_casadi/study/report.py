@@ -49,8 +49,8 @@ from tk_casadi.transfer.report import MARK, MEASURES_NOTE
 
 __all__ = ["BASELINE", "Cell", "ESTABLISHED_NOTE", "LearnedCell", "PairedDifference",
            "PairedSeed", "best_cells", "censored_L", "established_mark", "markdown_table",
-           "multi_source_comparisons", "paired_seeds", "paired_summary", "paper_table", "read_table_csv", "side_by_side",
-           "summarise", "write_outputs"]
+           "multi_source_comparisons", "paired_seeds", "paired_summary", "paper_table",
+           "read_table_csv", "side_by_side", "summarise", "write_outputs"]
 
 
 @dataclass(frozen=True)
@@ -384,7 +384,7 @@ def multi_source_comparisons(result) -> dict:
     if not single or not multi:
         return out
     for t in cfg.targets:
-        def run(a, s):
+        def run(a, s, t=t):
             return result.runs.get((t.name, a, s))
 
         for m in multi:
