@@ -322,8 +322,14 @@ def test_multi_source_study_quick_runs_every_row_on_its_sources(tmp_path):
     single = json.loads((out / "runs" / "pole1.5" / "tk_laza_residual_0.25kg_seed0.json")
                         .read_text())
     assert single["transfer_config"]["source"]["plant_params"]["pole_mass"] == 0.25
-    for f in ("table.md", "table.csv", "runs.csv", "curves.png", "report.md"):
+    for f in ("table.md", "table.csv", "runs.csv", "curves.png", "report.md",
+              "multi_source.csv"):
         assert (out / f).stat().st_size > 0
+    # one seed: the comparisons are there, each with too few seeds for an interval
+    several = (out / "multi_source.csv").read_text().splitlines()
+    assert len(several) == 1 + 2 * (4 * 2 + 1)   # per target: 4 rows x 2, and one subset
+    assert all("too few seeds" in line for line in several[1:])
+    assert "## Several sources against one" in (out / "report.md").read_text()
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "reusing 16 finished run(s)" in again.stdout
 
