@@ -55,7 +55,7 @@ from tk_casadi.cli.common import parse_risk_schedule  # noqa: E402
 from tk_casadi.constraints import bounds_from_plant  # noqa: E402
 from tk_casadi.errors import OptionError  # noqa: E402
 from tk_casadi.learner import Learner, run_episode  # noqa: E402
-from tk_casadi.results import load_result, write_result  # noqa: E402
+from tk_casadi.results import load_result, read_json, write_result  # noqa: E402
 from tk_casadi.search import (  # noqa: E402
     INFEASIBLE_STARTS,
     PHASE_ONE_MAX_ITER,
@@ -287,6 +287,63 @@ def summarise(results: dict[str, list[dict]], cfg: dict) -> str:
     return "\n".join(lines)
 
 
+def load_other_rule(folder: Path, cfg: dict, seeds) -> tuple[dict[int, dict], str]:
+    """The constrained arm's files of ``folder`` for ``seeds``, made by the same study
+    settings as ``cfg`` except the constraint's own (:data:`CONSTRAINT_SETTINGS`, read from
+    each file; one the file does not record was added to the study after it was made):
+    ``{seed: record}`` and a line saying which constraint settings differ.
+    Each file is validated as the study's own are (configuration hash, completeness) and
+    left in place if rejected."""
+    found, differ = {}, set()
+    for seed in seeds:
+        path = Path(folder) / f"constrained_seed_{seed}.json"
+        if not path.is_file():
+            continue
+        try:
+            theirs = read_json(path).get("config", {})
+        except (OSError, ValueError):
+            theirs = {}
+        # a constraint setting the file does not record was made before it existed
+        other = {k: v for k, v in cfg.items() if k not in CONSTRAINT_SETTINGS or k in theirs}
+        other.update({k: theirs[k] for k in CONSTRAINT_SETTINGS if k in theirs})
+        rec = load_result(path, run_config(other, "constrained", seed),
+                          validate=check_result(other), move_bad=False)
+        if rec is not None:
+            found[seed] = rec
+            differ |= {f"{k} {cfg[k]!r} here, " + (f"{other[k]!r} there" if k in other
+                                                   else "not recorded there")
+                       for k in CONSTRAINT_SETTINGS if k in cfg and other.get(k) != cfg[k]}
+    return found, "; ".join(sorted(differ)) or "none"
+
+
+def compare_rules(results: dict[str, list[dict]], other: dict[int, dict], folder,
+                  differ: str) -> str:
+    """This study's constrained arm against another rule's (``other``, by seed): per seed
+    the swing-ups and rail contacts of both, and the mean difference (this − other) of the
+    per-seed rates with a Student-t interval and a percentile bootstrap over seeds."""
+    mine = {r["seed"]: r for r in results.get("constrained", [])}
+    seeds = sorted(set(mine) & set(other))
+    lines = [f"constrained arm against {folder}'s (constraint settings that differ: "
+             f"{differ}), {len(seeds)} seeds in both:"]
+    if not seeds:
+        return "\n".join(lines + ["  no seed in both"])
+    rng = np.random.default_rng(0)
+    for key, what in (("learned", "swing-ups"), ("violated", "rail contacts")):
+        a = np.array([np.mean(mine[s]["evaluation"][key]) for s in seeds])
+        b = np.array([np.mean(other[s]["evaluation"][key]) for s in seeds])
+        d = a - b
+        mean, lo, hi = _t_interval(d)
+        boot = rng.choice(d, (10_000, d.size)).mean(axis=1)
+        n = len(mine[seeds[0]]["evaluation"][key])
+        per = ", ".join(f"{s}: {round(x * n)}/{round(y * n)}" for s, x, y in zip(seeds, a, b,
+                                                                               strict=True))
+        lines += [f"  {what} of {n} per seed, here/there: {per}",
+                  f"  {what}, here minus there, paired by seed: {mean:+.1%} (95 % t-interval "
+                  f"{lo:+.1%} to {hi:+.1%}; bootstrap over seeds "
+                  f"{np.quantile(boot, 0.025):+.1%} to {np.quantile(boot, 0.975):+.1%})"]
+    return "\n".join(lines)
+
+
 def config_from_args(args: argparse.Namespace) -> dict:
     """Everything that determines a result (stored in every result file)."""
     return {"episodes": args.episodes, "initial_episodes": 1, "basis": args.basis,
@@ -354,6 +411,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="processes per search (results do not depend on it)")
     ap.add_argument("--out", default="results/constrained_swingup")
     ap.add_argument("--quick", action="store_true", help="CI size (no claim)")
+    ap.add_argument("--compare-with", metavar="DIR", default=None,
+                    help="after the summary, pair the constrained arm seed by seed with the "
+                         "constrained arm in DIR (another --infeasible-start, --risk, ...; "
+                         "the other settings must be the same)")
     args = ap.parse_args(argv)
     if args.quick:
         args.seeds, args.episodes, args.basis, args.max_iter = 1, 1, 5, 5
@@ -395,6 +456,11 @@ def main(argv: list[str] | None = None) -> int:
             results[arm].append(res)
     print()
     print(summarise(results, cfg))
+    if args.compare_with:
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        other, differ = load_other_rule(Path(args.compare_with), cfg, seeds)
+        print()
+        print(compare_rules(results, other, args.compare_with, differ))
     return 0
 
 

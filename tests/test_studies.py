@@ -478,3 +478,59 @@ def test_constrained_swingup_pairs_the_success_rates_by_seed():
     assert n == 3
     np.testing.assert_allclose([mean, lo, hi], [d.mean(), d.mean() - half, d.mean() + half])
     assert _seed_paired({"constrained": results["constrained"]}, "learned")[3] == 0
+
+
+def test_constrained_swingup_compares_another_rules_files_seed_by_seed(tmp_path):
+    """--compare-with: the other folder's constrained files are used only when made by the
+    same study settings (any constraint setting may differ, and is named), complete, and
+    the paired differences are the hand-computed ones."""
+    from studies.constrained_swingup import (
+        check_result,
+        compare_rules,
+        config_from_args,
+        load_other_rule,
+        parse_args,
+        run_config,
+    )
+    from tk_casadi.results import write_result
+
+    T, F = True, False
+    cfg = config_from_args(parse_args(["--quick", "--infeasible-start", "relax"]))
+    n_ep = cfg["initial_episodes"] + cfg["episodes"]
+
+    def record(seed, learned, violated):
+        return {"seed": seed, "rewards": [0.0] * n_ep, "learned_per_episode": [False] * n_ep,
+                "rail_steps_per_episode": [0] * n_ep, "search_seconds": [1.0],
+                "search_cpu_seconds": [1.0], "search_feasible": [True], "theta": [0.0],
+                "evaluation": {"learned": learned, "violated": violated,
+                               "reward": [0.0] * 3, "max_abs_x": [0.0] * 3}}
+
+    other_cfg = {**cfg, "infeasible_start": "both"}
+    del other_cfg["phase_one_budget"]          # a file from before the setting existed
+    for seed, (lr, vi) in {0: ([T, T, T], [F, F, F]), 1: ([F, F, F], [T, F, F])}.items():
+        write_result(tmp_path / f"constrained_seed_{seed}.json", record(seed, lr, vi),
+                     run_config(other_cfg, "constrained", seed))
+    check_result(other_cfg)(record(0, [T] * 3, [F] * 3))         # the records are complete
+    # another track limit is another study: not used
+    write_result(tmp_path / "constrained_seed_2.json", record(2, [T] * 3, [F] * 3),
+                 run_config({**other_cfg, "track_limit": 0.7}, "constrained", 2))
+    # an incomplete file is not used either, and stays where it is
+    bad = record(3, [T] * 3, [F] * 3)
+    bad["evaluation"]["learned"] = [T]
+    write_result(tmp_path / "constrained_seed_3.json", bad,
+                 run_config(other_cfg, "constrained", 3))
+    found, differ = load_other_rule(tmp_path, cfg, range(5))
+    assert sorted(found) == [0, 1] and (tmp_path / "constrained_seed_3.json").exists()
+    assert "infeasible_start 'relax' here, 'both' there" in differ
+    assert "phase_one_budget" in differ and "not recorded there" in differ
+    mine = {"constrained": [record(0, [T, F, F], [F, F, F]), record(1, [T, T, F], [F, F, F]),
+                            record(4, [T, T, T], [F, F, F])]}
+    text = compare_rules(mine, found, tmp_path, differ)
+    assert "2 seeds in both" in text and "here/there: 0: 1/3, 1: 2/0" in text
+    # swing-up rates here minus there: 1/3 - 1 and 2/3 - 0; their mean +0.0 %
+    d = np.array([1 / 3 - 1, 2 / 3])
+    from scipy import stats
+    half = stats.t.ppf(0.975, 1) * d.std(ddof=1) / np.sqrt(2)
+    assert f"swing-ups, here minus there, paired by seed: {d.mean():+.1%} (95 % t-interval " \
+           f"{d.mean() - half:+.1%} to {d.mean() + half:+.1%}" in text
+    assert "rail contacts, here minus there, paired by seed: -16.7%" in text
