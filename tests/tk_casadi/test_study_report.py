@@ -417,7 +417,11 @@ def test_multi_source_rows_against_the_single_sources_are_the_hand_computed_ones
     assert text[0].startswith("target,row,against,seeds,mean_diff")
     assert any(line.startswith("pole1.5,tk_multi_best_fit,best single source in hindsight "
                                "(tk_laza_residual_1.0kg),6,") for line in text)
-    assert "## Several sources against one" in (tmp_path / "report.md").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "## Several sources against one" in report
+    # rows are headed by their Row labels (the names stay in the CSV files)
+    assert "| TK multi (best fit), 3 sources | 6 | TK_laza (residual) from 1.0 kg: +" in report
+    assert "| TK_laza (residual) from 0.25 kg |" in (tmp_path / "table.md").read_text()
 
 
 def test_a_study_without_multi_source_rows_writes_no_multi_source_file(result, tmp_path):

@@ -442,14 +442,16 @@ def multi_source_tables(result, comparisons: dict, target) -> list[str]:
     lines = ["| Multi-source row | seeds | R − best single source (in hindsight) | "
              "R − average single source | R − the same rule with fewer sources |",
              "| --- | --- | --- | --- | --- |"]
+    cfg = result.config
     for m, c in mine.items():
-        fewer = "; ".join(f"− {o}: {d.text(1)}" for o, d in c["vs_fewer_sources"].items())
-        lines.append(f"| {_label(m)} | {len(c['seeds'])} | {c['best_single']}: "
-                     f"{c['vs_best_single'].text(1)} | {c['vs_average_single'].text(1)} | "
-                     f"{fewer or '-'} |")
+        fewer = "; ".join(f"− {_label(o, cfg)}: {d.text(1)}"
+                          for o, d in c["vs_fewer_sources"].items())
+        lines.append(f"| {_label(m, cfg)} | {len(c['seeds'])} | "
+                     f"{_label(c['best_single'], cfg)}: {c['vs_best_single'].text(1)} | "
+                     f"{c['vs_average_single'].text(1)} | {fewer or '-'} |")
     first = next(iter(mine.values()))
     lines += ["", "Mean R of the single-source rows on those seeds: " + ", ".join(
-        f"{a} {v:.1f}" for a, v in first["single_means"].items()) + "."]
+        f"{_label(a, cfg)} {v:.1f}" for a, v in first["single_means"].items()) + "."]
     return lines
 
 
@@ -504,7 +506,7 @@ def paired_tables(result, summary: dict, pairs: list[PairedSeed], target) -> lis
         s = summary[(target.name, a)]
         k = s["L_unknown"]
         unknown = f" (L not known on {k} seed{'s' if k > 1 else ''}, left out)" if k else ""
-        lines.append(f"| {_label(a)} | {s['seeds']} | {s['R'].text(1)} | "
+        lines.append(f"| {_label(a, cfg)} | {s['seeds']} | {s['R'].text(1)} | "
                      f"{s['L'].text(2)}{unknown} | {' / '.join(map(str, s['learned']))} |")
     mine = [p for p in pairs if p.target == target.name]
     seeds = sorted({p.seed for p in mine})
@@ -527,7 +529,7 @@ def paired_tables(result, summary: dict, pairs: list[PairedSeed], target) -> lis
             dl = "" if p.L_diff is None else f" ({p.L_diff:+d})"
             cells.append(f"R {p.R:.1f} ({p.R_diff:+.1f}), "
                          f"L {_L_text(p.L, p.learned, p.L_known)}{dl}")
-        lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_label(a, cfg)} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -560,7 +562,12 @@ def _paired_method(summary: dict) -> list[str]:
     ]
 
 
-def _label(name: str) -> str:
+def _label(name: str, config=None) -> str:
+    """A row's heading: its :class:`~tk_casadi.study.config.Row` label in ``config``'s rows
+    if it has one, else the algorithm's label, else the name itself."""
+    for r in getattr(config, "rows", ()) or ():
+        if r.name == name and r.label:
+            return r.label
     return ALGORITHMS[name].label if name in ALGORITHMS else name
 
 
@@ -612,7 +619,7 @@ def markdown_table(result, stats: dict | None = None, paired: dict | None = None
                 text = f"**{text}**" if (t.name, a, m) in best else text
                 cells.append(text + ("" if s is None else established_mark(paired, t.name, a,
                                                                            m)))
-        lines.append(f"| {_label(a)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_label(a, cfg)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -628,7 +635,7 @@ def paper_table(config) -> str:
         cells = []
         for t in config.targets:
             cells += list(config.paper.get(t.name, {}).get(a, ("-", "-", "-")))
-        label = _reference_label(config) if a == "reference" else _label(a)
+        label = _reference_label(config) if a == "reference" else _label(a, config)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -648,9 +655,10 @@ def side_by_side(result, stats: dict, target) -> str:
         s = stats.get((target.name, a))
         pr = paper.get(a, ("-", "-", "-"))
         if s is None:
-            lines.append(f"| {_label(a)} | 0 | - | {pr[0]} | - | {pr[1]} | - | {pr[2]} | - |")
+            lines.append(f"| {_label(a, result.config)} | 0 | - | {pr[0]} | - | {pr[1]} | - "
+                         f"| {pr[2]} | - |")
             continue
-        lines.append(f"| {_label(a)} | {s['seeds']} | {s['R'].text()} | {pr[0]} | "
+        lines.append(f"| {_label(a, result.config)} | {s['seeds']} | {s['R'].text()} | {pr[0]} | "
                      f"{s['P'].text()} | {pr[1]} | {s['T'].text(1)} | {pr[2]} | "
                      f"{s['L'].text()} |")
     return "\n".join(lines)
@@ -672,7 +680,7 @@ def table_csv(result, stats: dict) -> str:
                  f"{t.name}_L_median", f"{t.name}_seeds"]
     rows = [head]
     for a in cfg.algorithms:
-        row = [a, _label(a)]
+        row = [a, _label(a, result.config)]
         for t in cfg.targets:
             s = stats.get((t.name, a))
             for m in "RPT":
@@ -728,7 +736,7 @@ def plot_curves(result, path) -> None:
             k = min(len(r.rewards) for r in runs)
             Y = np.array([r.rewards[:k] for r in runs])
             x = np.arange(1, k + 1)
-            line, = top.plot(x, Y.mean(0), "o-", ms=3, label=_label(a))
+            line, = top.plot(x, Y.mean(0), "o-", ms=3, label=_label(a, cfg))
             bottom.plot(x, Y.std(0), "o-", ms=3, color=line.get_color())
         ref = result.reference.get(t.name)
         if ref:
@@ -781,7 +789,7 @@ def _settings(result, opts) -> list[str]:
         lines.append(f"- source artefact manifest SHA-256 `{src['manifest_sha256'][:16]}...`")
     lines.append("- targets: " + "; ".join(
         f"{t.label} = `{t.plant}` {t.params or '(default parameters)'}" for t in cfg.targets))
-    lines.append("- algorithms: " + ", ".join(f"{_label(a)} (`{a}`)" for a in cfg.algorithms))
+    lines.append("- algorithms: " + ", ".join(f"{_label(a, cfg)} (`{a}`)" for a in cfg.algorithms))
     lines.append(f"- seeds: {list(cfg.seeds)} (each seeds the target's initial states, the "
                  "random actions and the filters' draws)")
     lines.append(f"- target episodes: {cfg.episodes + 1} (the first runs the source policy, "
@@ -905,7 +913,7 @@ def write_outputs(result, opts) -> dict:
         for a in cfg.algorithms:
             w = [r.wall_seconds for (t, al, s), r in result.runs.items() if al == a]
             if w:
-                per_algo.append(f"{_label(a)} {format_seconds(float(np.mean(w)))}")
+                per_algo.append(f"{_label(a, cfg)} {format_seconds(float(np.mean(w)))}")
         lines += ["## Wall time", "",
                   f"Runs on disk: {format_seconds(sum(walls))} of run time in all (sum over "
                   f"runs, each on one core), mean per run by algorithm: "
