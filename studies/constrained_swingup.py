@@ -204,16 +204,27 @@ def _newcombe(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
         d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
 
 
+def _paired_rates(mine: dict[int, dict], other: dict[int, dict], key: str):
+    """The seeds both ``{seed: record}`` maps hold and, on them, each side's rate of
+    evaluation ``key`` (the fraction of evaluation episodes where it holds)."""
+    seeds = sorted(set(mine) & set(other))
+    def rates(by_seed):
+        return np.array([np.mean(by_seed[s]["evaluation"][key]) for s in seeds], dtype=float)
+    return seeds, rates(mine), rates(other)
+
+
+def _by_seed(results: dict[str, list[dict]], arm: str) -> dict[int, dict]:
+    return {r["seed"]: r for r in results.get(arm, [])}
+
+
 def _seed_paired(results: dict[str, list[dict]], key: str) -> tuple[float, float, float, int]:
     """Constrained minus unconstrained rate of evaluation ``key`` per seed, over the seeds
     both arms hold: mean, 95 % t-interval (NaN for one seed) and the number of seeds."""
-    def rates(arm):
-        return {r["seed"]: float(np.mean(r["evaluation"][key])) for r in results.get(arm, [])}
-    con, unc = rates("constrained"), rates("unconstrained")
-    seeds = sorted(set(con) & set(unc))
+    seeds, con, unc = _paired_rates(_by_seed(results, "constrained"),
+                                    _by_seed(results, "unconstrained"), key)
     if not seeds:
         return float("nan"), float("nan"), float("nan"), 0
-    return (*_t_interval([con[s] - unc[s] for s in seeds]), len(seeds))
+    return (*_t_interval(con - unc), len(seeds))
 
 
 def summarise(results: dict[str, list[dict]], cfg: dict) -> str:
@@ -321,7 +332,7 @@ def compare_rules(results: dict[str, list[dict]], other: dict[int, dict], folder
     """This study's constrained arm against another rule's (``other``, by seed): per seed
     the swing-ups and rail contacts of both, and the mean difference (this − other) of the
     per-seed rates with a Student-t interval and a percentile bootstrap over seeds."""
-    mine = {r["seed"]: r for r in results.get("constrained", [])}
+    mine = _by_seed(results, "constrained")
     seeds = sorted(set(mine) & set(other))
     lines = [f"constrained arm against {folder}'s (constraint settings that differ: "
              f"{differ}), {len(seeds)} seeds in both:"]
@@ -329,8 +340,7 @@ def compare_rules(results: dict[str, list[dict]], other: dict[int, dict], folder
         return "\n".join(lines + ["  no seed in both"])
     rng = np.random.default_rng(0)
     for key, what in (("learned", "swing-ups"), ("violated", "rail contacts")):
-        a = np.array([np.mean(mine[s]["evaluation"][key]) for s in seeds])
-        b = np.array([np.mean(other[s]["evaluation"][key]) for s in seeds])
+        _, a, b = _paired_rates(mine, other, key)
         d = a - b
         mean, lo, hi = _t_interval(d)
         boot = rng.choice(d, (10_000, d.size)).mean(axis=1)

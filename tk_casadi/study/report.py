@@ -387,10 +387,14 @@ def multi_source_comparisons(result) -> dict:
         def run(a, s, t=t):
             return result.runs.get((t.name, a, s))
 
-        for m in multi:
-            seeds = [s for s in cfg.seeds if run(m, s) is not None and all(
+        def common_seeds(m, others):
+            """Seeds where ``m`` and every row of ``others`` ran the same episodes."""
+            return [s for s in cfg.seeds if run(m, s) is not None and all(
                 run(a, s) is not None and len(run(a, s).rewards) == len(run(m, s).rewards)
-                for a in single)]
+                for a in others)]
+
+        for m in multi:
+            seeds = common_seeds(m, single)
             if not seeds:
                 continue
             R = {a: np.array([run(a, s).rpt.R for s in seeds], dtype=float)
@@ -404,8 +408,7 @@ def multi_source_comparisons(result) -> dict:
                 if o == m or other.algorithm != row.algorithm or not (
                         set(other.sources) < set(row.sources)):
                     continue
-                both = [s for s in cfg.seeds if run(m, s) is not None and run(o, s)
-                        is not None and len(run(o, s).rewards) == len(run(m, s).rewards)]
+                both = common_seeds(m, [o])
                 fewer[o] = PairedDifference.of("R", [run(m, s).rpt.R for s in both],
                                                [run(o, s).rpt.R for s in both])
             out[(t.name, m)] = {
@@ -565,10 +568,8 @@ def _paired_method(summary: dict) -> list[str]:
 def _label(name: str, config=None) -> str:
     """A row's heading: its :class:`~tk_casadi.study.config.Row` label in ``config``'s rows
     if it has one, else the algorithm's label, else the name itself."""
-    for r in getattr(config, "rows", ()) or ():
-        if r.name == name and r.label:
-            return r.label
-    return ALGORITHMS[name].label if name in ALGORITHMS else name
+    label = config.row(name).label if getattr(config, "rows", ()) else ""
+    return label or (ALGORITHMS[name].label if name in ALGORITHMS else name)
 
 
 def _reference_label(config) -> str:
