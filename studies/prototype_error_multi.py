@@ -11,8 +11,13 @@ Errors are RMSE per state delta divided by that delta's std over the true target
 all source inputs, averaged over the four deltas. Lazaric's filter, k = m - n = 200, the
 filter's generator ``[seed, 1]`` as in a run.
 
+``--coverage`` prints instead where each source's rows lie: the fraction of its rows with
+the pole within 25.8 degrees of upright (``cos(theta) < -0.9``; upright is ``theta = pi``),
+in all and per source episode, beside the source run's rewards (no target, no fit).
+
     python studies/prototype_error_multi.py                     # targets 1.5, 2.0 kg, seeds 0-4
     python studies/prototype_error_multi.py --masses 2.0 --seeds 0
+    python studies/prototype_error_multi.py --coverage          # the sources' rows, seconds
 """
 
 from __future__ import annotations
@@ -38,7 +43,29 @@ from tk_casadi.transfer.artifact import shipped_source  # noqa: E402
 from tk_casadi.transfer.multi import RULES, generate_prototypes_multi  # noqa: E402
 
 ORDER = ("1.0", "0.5", "0.25")   # as the study's multi-source rows: nearest first
+#: upright within acos(0.9) = 25.8 degrees: cos(theta) below this (upright is theta = pi)
+UPRIGHT_COS = -0.9
 
+
+def upright_fraction(cos_theta: np.ndarray) -> float:
+    """The fraction of rows whose pole is within 25.8 degrees of upright."""
+    return float(np.mean(np.asarray(cos_theta) < UPRIGHT_COS))
+
+
+def coverage(srcs: dict) -> None:
+    """Print where each source's rows lie: near upright in all and per source episode."""
+    print("| source | rows | near upright | per source episode (rows near upright) | "
+          "source run's rewards (max 40) |")
+    print("| --- | --- | --- | --- | --- |")
+    for key in sorted(srcs, key=float):
+        src = srcs[key]
+        # the model input holding cos(theta): augmented index D + 1 (sin, cos follow x)
+        cos_t = src.inputs[:, src.model_inputs.index(src.state_dim + 1)]
+        per = [int(np.sum(cos_t[src.episode == e] < UPRIGHT_COS))
+               for e in np.unique(src.episode)]
+        rewards = ", ".join(f"{r:.1f}" for r in src.episode_rewards)
+        print(f"| {key} kg | {len(cos_t)} | {upright_fraction(cos_t):.2f} | "
+              f"{' / '.join(map(str, per))} | {rewards} |")
 
 def main(argv: list[str] | None = None) -> int:
     from tk_casadi.cli.common import limit_blas_threads
@@ -47,8 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--masses", type=float, nargs="+", default=[1.5, 2.0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--coverage", action="store_true",
+                    help="only where each source's rows lie (near upright), no target")
     args = ap.parse_args(argv)
     srcs = {k: load_source(shipped_source(MULTI_SOURCES[k])) for k in ORDER}
+    if args.coverage:
+        if any(tuple(s.angle_indices) != (2,) for s in srcs.values()):
+            raise SystemExit("--coverage reads the cart-pole layout (one angle, index 2)")
+        coverage(srcs)
+        return 0
     fss = {k: fit_source_model(s.inputs, s.targets, init_log_hyp=s.log_hyp)
            for k, s in srcs.items()}
     first = srcs[ORDER[0]]

@@ -534,3 +534,28 @@ def test_constrained_swingup_compares_another_rules_files_seed_by_seed(tmp_path)
     assert f"swing-ups, here minus there, paired by seed: {d.mean():+.1%} (95 % t-interval " \
            f"{d.mean() - half:+.1%} to {d.mean() + half:+.1%}" in text
     assert "rail contacts, here minus there, paired by seed: -16.7%" in text
+
+
+def test_prototype_error_multi_coverage_counts_the_rows_near_upright():
+    """The coverage table against the angle itself: arctan2 of the stored (sin, cos)
+    within acos(0.9) of upright, per source and per source episode."""
+    from tk_casadi.study.catalog import MULTI_SOURCES
+    from tk_casadi.transfer import load_source, shipped_source
+
+    cmd = [sys.executable, str(ROOT / "studies" / "prototype_error_multi.py"), "--coverage"]
+    env = dict(os.environ, MUJOCO_GL="disable", PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = {m.group(1): m for m in re.finditer(
+        r"^\| ([0-9.]+) kg \| (\d+) \| ([0-9.]+) \| ([0-9 /]+) \|", res.stdout, re.M)}
+    assert sorted(rows, key=float) == ["0.25", "0.5", "1.0"]
+    for key, m in rows.items():
+        src = load_source(shipped_source(MULTI_SOURCES[key]))
+        sin_t = src.inputs[:, src.model_inputs.index(src.state_dim)]
+        cos_t = src.inputs[:, src.model_inputs.index(src.state_dim + 1)]
+        off = np.abs(np.angle(np.exp(1j * (np.arctan2(sin_t, cos_t) - np.pi))))
+        near = off < np.arccos(0.9)
+        assert int(m.group(2)) == len(near)
+        assert float(m.group(3)) == pytest.approx(near.mean(), abs=0.005)
+        per = [int(v) for v in m.group(4).split(" / ")]
+        assert per == [int(near[src.episode == e].sum()) for e in np.unique(src.episode)]
