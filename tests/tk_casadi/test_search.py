@@ -306,15 +306,29 @@ def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search)
     gx, gp = sweep.gradients(theta0, p)
     assert (sweep.n_value, sweep.n_value_grad) == (nv, nvg + 1)  # one sweep for both
     assert_all_within_floor([gx, gp], [gx_ad, gp_ad], floors[1:], what="gradients")
-    # central differences of the plain return; the return's own rounding noise (~1e-10
-    # here, and the Callback's two Functions differ by as much) rules out steps below 1e-4
-    eps = 1e-4
-    for i in (0, theta0.size // 2, theta0.size - 1):
+    # central differences of the plain return, with a tolerance from what was measured:
+    # the truncation error, estimated by the change of the difference quotient when the
+    # step is doubled, and 10x the return's own rounding noise at the two points (its
+    # floor, 2-5e-10 on an AVX-512 EPYC, native and x86-64-v2 builds) over the step: about
+    # 1e-5, where the quotients missed by 1-6e-7 there (a fixed 1e-3 relative tolerance at
+    # a step of 1e-4 failed on that CPU's x86-64-v2 build: noise / step was 6e-6)
+    def minus_objective(x):
+        return -float(search._objective(x, p))
+
+    def quotient(i, h):
         e = np.zeros(theta0.size)
-        e[i] = eps
-        fd = -float(search._objective(theta0 + e, p) - search._objective(theta0 - e, p)) / (
-            2 * eps)
-        assert fd == pytest.approx(gx[i], rel=1e-3, abs=1e-6)
+        e[i] = h
+        return (minus_objective(theta0 + e) - minus_objective(theta0 - e)) / (2 * h), e
+
+    eps = 3e-4
+    for i in (0, theta0.size // 2, theta0.size - 1):
+        fd, e = quotient(i, eps)
+        truncation = abs(quotient(i, 2 * eps)[0] - fd)
+        noise = max(floor_of(minus_objective, theta0 + e)[0],
+                    floor_of(minus_objective, theta0 - e)[0])
+        tol = truncation + 10 * noise / eps
+        assert abs(fd - gx[i]) <= tol, (i, fd, gx[i], truncation, noise)
+        assert tol < 0.01 * np.max(np.abs(gx))  # still a check: 1 % of the largest entry
     # through CasADi, as IPOPT calls it: the Jacobian Callback reads the same cache
     f_cb = ca.Function("cb", [th, pp], [sweep(th, pp), ca.gradient(sweep(th, pp), th)])
     x1 = theta0 + 0.01
