@@ -47,11 +47,6 @@ ORDER = ("1.0", "0.5", "0.25")   # as the study's multi-source rows: nearest fir
 UPRIGHT_COS = -0.9
 
 
-def upright_fraction(cos_theta: np.ndarray) -> float:
-    """The fraction of rows whose pole is within 25.8 degrees of upright."""
-    return float(np.mean(np.asarray(cos_theta) < UPRIGHT_COS))
-
-
 def coverage(srcs: dict) -> None:
     """Print where each source's rows lie: near upright in all and per source episode."""
     print("| source | rows | near upright | per source episode (rows near upright) | "
@@ -60,12 +55,12 @@ def coverage(srcs: dict) -> None:
     for key in sorted(srcs, key=float):
         src = srcs[key]
         # the model input holding cos(theta): augmented index D + 1 (sin, cos follow x)
-        cos_t = src.inputs[:, src.model_inputs.index(src.state_dim + 1)]
-        per = [int(np.sum(cos_t[src.episode == e] < UPRIGHT_COS))
-               for e in np.unique(src.episode)]
+        near = src.inputs[:, src.model_inputs.index(src.state_dim + 1)] < UPRIGHT_COS
+        per = [int(near[src.episode == e].sum()) for e in np.unique(src.episode)]
         rewards = ", ".join(f"{r:.1f}" for r in src.episode_rewards)
-        print(f"| {key} kg | {len(cos_t)} | {upright_fraction(cos_t):.2f} | "
+        print(f"| {key} kg | {len(near)} | {near.mean():.2f} | "
               f"{' / '.join(map(str, per))} | {rewards} |")
+
 
 def main(argv: list[str] | None = None) -> int:
     from tk_casadi.cli.common import limit_blas_threads
