@@ -62,6 +62,10 @@ def build_options(cfg: dict) -> LearnerOptions:
                              min_improvement=cfg["min_improvement"],
                              stall_iterations=cfg["stall_iterations"],
                              stall_tolerance=cfg["stall_tolerance"],
+                             # the absolute rule alone unless the configuration says
+                             # otherwise: its files record every search setting, and
+                             # those made before the relative rule have no such key
+                             stall_relative=cfg.get("stall_relative", 0.0),
                              watchdog=cfg["watchdog"],
                              lbfgs_initialization=cfg["lbfgs_initialization"],
                              ipopt_options=dict(cfg["ipopt"])),

@@ -99,11 +99,19 @@ class SearchOptions:
         before any solve and each solve is deterministic.
     stall_iterations : int
         Stop a solve once its best predicted return has improved by less than
-        ``stall_tolerance`` over the last ``stall_iterations`` IPOPT iterations
+        ``stall_tolerance`` (or ``stall_relative`` of itself, the larger) over the last
+        ``stall_iterations`` IPOPT iterations
         (0: never; the solve runs to ``max_iter``). Such a solve reports status
         ``"Stalled"``, which counts as success. Default 25, as in the swing-up study.
     stall_tolerance : float
         Improvement of the predicted return (in reward units) that counts as progress.
+    stall_relative : float
+        The same as a fraction of the best predicted return so far: progress over the
+        window is an improvement of more than ``max(stall_tolerance, stall_relative *
+        |best return|)``. 0 (the default): the absolute tolerance alone. ``5e-3`` stops a
+        search at a return of 25 once it gains less than 0.125 in 25 iterations, about the
+        model's own error on the return of the policy it then runs (issue 22, measured in
+        ``docs/pilco_engine.md``).
     random_start_margin : float
         A solve from a random start replaces the warm start's result only when its
         predicted return is higher by more than this fraction of the warm start's (0: any
@@ -179,6 +187,7 @@ class SearchOptions:
     workers: int = 1
     stall_iterations: int = 25
     stall_tolerance: float = 1e-2
+    stall_relative: float = 0.0
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
     lbfgs_initialization: str = "scalar2"
@@ -193,7 +202,7 @@ class SearchOptions:
         f.integer("max_iter", "workers", minimum=1)
         f.integer("restarts", "random_starts", "stall_iterations", minimum=0)
         f.real("max_wall_time", "tol", "restart_scale", "stall_tolerance", above=0)
-        f.real("random_start_margin", "min_improvement", minimum=0)
+        f.real("random_start_margin", "min_improvement", "stall_relative", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
         f.choice("infeasible_start", INFEASIBLE_STARTS)
         f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
@@ -316,10 +325,11 @@ class _BestIterate(_IterationCallback):
     """IPOPT iteration callback that remembers the iterate with the lowest objective."""
 
     def __init__(self, nx: int, ng: int, np_: int, stall_iterations: int = 0,
-                 stall_tolerance: float = 0.0) -> None:
+                 stall_tolerance: float = 0.0, stall_relative: float = 0.0) -> None:
         ca.Callback.__init__(self)
         self.nx, self.ng, self.np_ = nx, ng, np_
         self.stall_iterations, self.stall_tolerance = stall_iterations, stall_tolerance
+        self.stall_relative = stall_relative
         self.reset()
         self.construct("best_iterate", {})
 
@@ -339,7 +349,8 @@ class _BestIterate(_IterationCallback):
         self.best_so_far.append(self.best_f)
         k = self.stall_iterations
         if k and len(self.best_so_far) > k and (
-                self.best_so_far[-k - 1] - self.best_f < self.stall_tolerance):
+                self.best_so_far[-k - 1] - self.best_f
+                < max(self.stall_tolerance, self.stall_relative * abs(self.best_f))):
             self.stalled = True
             return [1]  # IPOPT stops with User_Requested_Stop
         return [0]
@@ -372,9 +383,10 @@ class _BestFeasibleIterate(_BestIterate):
     becomes feasible. The stall rule counts only feasible progress."""
 
     def __init__(self, nx: int, ng: int, np_: int, stall_iterations: int = 0,
-                 stall_tolerance: float = 0.0, tol: float = 1e-4) -> None:
+                 stall_tolerance: float = 0.0, tol: float = 1e-4,
+                 stall_relative: float = 0.0) -> None:
         self.tol = tol
-        super().__init__(nx, ng, np_, stall_iterations, stall_tolerance)
+        super().__init__(nx, ng, np_, stall_iterations, stall_tolerance, stall_relative)
 
     def reset(self) -> None:
         super().reset()
@@ -563,7 +575,7 @@ class PolicySearch:
             self._sweep = None
             f_nlp = -J
         self._recorder = _BestIterate(policy.n_params, 0, D + D * D, o.stall_iterations,
-                                      o.stall_tolerance)
+                                      o.stall_tolerance, o.stall_relative)
         nlp = {"x": theta, "p": p, "f": f_nlp}
         self._g_bounds: dict = {}
         if self.constraints:
@@ -573,7 +585,7 @@ class PolicySearch:
             self.feasibility_tol = float(o.ipopt_options.get("constr_viol_tol", 1e-4))
             self._recorder = _BestFeasibleIterate(policy.n_params, ng, D + D * D,
                                                   o.stall_iterations, o.stall_tolerance,
-                                                  self.feasibility_tol)
+                                                  self.feasibility_tol, o.stall_relative)
         opts = {
             "ipopt.max_iter": o.max_iter,
             "ipopt.max_wall_time": float(o.max_wall_time),
@@ -687,7 +699,8 @@ class PolicySearch:
             self._relaxed_recorder = _BestIterate(self.policy.n_params, 0,
                                                   self.spec.state_dim * (
                                                       1 + self.spec.state_dim),
-                                                  o.stall_iterations, o.stall_tolerance)
+                                                  o.stall_iterations, o.stall_tolerance,
+                                                  o.stall_relative)
             opts = dict(self._ipopt_opts, iteration_callback=self._relaxed_recorder)
             self._relaxed_solver = ca.nlpsol("policy_search_relaxed", "ipopt",
                                              {"x": theta, "p": pp, "f": f}, opts)

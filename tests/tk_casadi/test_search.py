@@ -281,6 +281,31 @@ def test_stall_stop_ends_where_the_trace_says(problem):
     assert res.expected_return == best[stop]
 
 
+def test_relative_stall_stop_ends_where_the_trace_says(problem):
+    """With ``stall_relative`` the progress needed over the window is that fraction of the
+    best return so far (when larger than the absolute tolerance): the solve stops at the
+    first iterate where the trace's gain falls below it, and not before."""
+    data, policy, spec, theta0 = problem
+    full = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(max_iter=20)), theta0)
+    best = np.maximum.accumulate(full.trace[0])
+    k, tol = 3, 1e-12
+    gains = np.array([best[i] - best[i - k] for i in range(k, len(best))])
+    ratios = gains / np.abs(best[k:])
+    assert gains.min() > tol  # the absolute tolerance alone would not stop this solve
+    rel = float(np.median(ratios))
+    stop = next(i for i in range(k, len(best))
+                if best[i] - best[i - k] < max(tol, rel * abs(best[i])))
+    assert k <= stop < 20
+    opts = SearchOptions(max_iter=20, stall_iterations=k, stall_tolerance=tol,
+                         stall_relative=rel)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SearchWarning)
+        res = PolicySearch(data, policy, spec, opts).solve(theta0, M0, S0)
+    assert res.status == "Stalled" and res.success
+    np.testing.assert_array_equal(res.trace[0], full.trace[0][:stop + 1])
+    assert res.expected_return == best[stop]
+
+
 def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search):
     """The NLP objective's value and gradient equal CasADi's AD of the return (and central
     differences); a gradient request at the last value's point costs no evaluation, and
@@ -396,6 +421,8 @@ def test_ipopt_options_override(problem):
     ({"workers": True}, "workers"),
     ({"stall_iterations": -1}, "stall_iterations"),
     ({"stall_tolerance": 0.0}, "stall_tolerance"),
+    ({"stall_relative": -1e-3}, "stall_relative"),
+    ({"stall_relative": float("nan")}, "stall_relative"),
     ({"ipopt_options": [("max_iter", 3)]}, "ipopt_options"),
     ({"lbfgs_initialization": "scalar9"}, "lbfgs_initialization"),
     ({"random_start_margin": -0.1}, "random_start_margin"),
