@@ -79,8 +79,10 @@ class TrainingData:
     row_noise: np.ndarray | None = None
 
 
-#: ``training_set(real_inputs, real_targets, episode) -> TrainingData``
-TrainingSetFn = Callable[[np.ndarray, np.ndarray, int], TrainingData]
+#: ``training_set(real_inputs, real_targets, episode) -> TrainingData`` or a tuple of
+#: them: candidates, each fitted and searched; the policy with the highest predicted
+#: return runs (:meth:`Learner.run`)
+TrainingSetFn = Callable[[np.ndarray, np.ndarray, int], "TrainingData | tuple[TrainingData, ...]"]
 
 
 @dataclass(frozen=True)
@@ -242,6 +244,7 @@ LATER_OPTIONS = {
     "sparse_gp.gp.hessian": "limited-memory",
     "search.value_with_gradient": True,
     "search.precompute_policy": False,
+    "search.stall_relative": 0.0,
     "constraints": (),
     "constraint_risk_schedule": None,
 }
@@ -295,6 +298,12 @@ class EpisodeRecord:
         search's chance constraints on this episode's model (True without constraints)
     search_constraint_violation : float, ``SearchResult.constraint_violation`` (NaN without
         constraints)
+    candidate : int, which of the training sets the hook offered the policy run was
+        searched on (0 when it offered one)
+    candidate_returns : tuple of float, the predicted return each candidate's search ended
+        with (empty when the hook offered one). With several, ``fit_seconds``,
+        ``search_seconds`` and ``search_cpu_seconds`` are those of all candidates, the
+        other search fields the chosen one's.
     """
 
     episode: int
@@ -325,6 +334,8 @@ class EpisodeRecord:
     events: tuple[PlantEvent, ...] = ()
     search_feasible: bool = True
     search_constraint_violation: float = float("nan")
+    candidate: int = 0
+    candidate_returns: tuple[float, ...] = ()
 
     @property
     def plant_failed(self) -> bool:
@@ -397,7 +408,8 @@ class LearningLog:
         keys = ("episode", "kind", "reward", "predicted_return", "search_initial_return",
                 "n_real", "n_prototypes", "fit_seconds", "search_seconds",
                 "interaction_seconds", "search_status", "search_iterations",
-                "search_evaluations", "search_cpu_seconds", "success", "plant_log")
+                "search_evaluations", "search_cpu_seconds", "success", "plant_log",
+                "candidate", "candidate_returns")
         return [{k: getattr(r, k) for k in keys} for r in self.records]
 
 
@@ -489,7 +501,10 @@ class Learner:
     ----------
     plant : tk_casadi.plant.Plant (e.g. ``models.load("cartpole")``)
     options : LearnerOptions
-    training_set : optional hook ``(real_inputs, real_targets, episode) -> TrainingData``
+    training_set : optional hook ``(real_inputs, real_targets, episode) -> TrainingData``,
+        or a tuple of candidate ``TrainingData``: each is fitted and searched from the same
+        warm start, and the policy whose search ends with the highest predicted return
+        runs (ties: the earlier candidate); the record says which
     on_episode : optional callback receiving each :class:`EpisodeRecord` (progress display)
     """
 
@@ -695,30 +710,48 @@ class Learner:
             parts = [transitions(self.spec, r.states, r.actions) for r in records]
             Xr = np.vstack([p[0] for p in parts])
             Yr = np.vstack([p[1] for p in parts])
-            data = self.training_set(Xr, Yr, len(records))
-            n_rows = len(data.inputs)
-            if not 0 <= data.n_prototypes <= n_rows:
-                raise ValueError(f"training_set returned n_prototypes = {data.n_prototypes} "
-                                 f"for {n_rows} rows")
-            init = data.init_log_hyp
-            if init is None and o.warm_start_hyperparameters:
-                init = log_hyp
-            t0 = time.perf_counter()
-            model = self._fit(data, init, model)
-            log_hyp = model.log_hyp
-            t_fit = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            offered = self.training_set(Xr, Yr, len(records))
+            several = isinstance(offered, (tuple, list))
+            candidates = tuple(offered) if several else (offered,)
+            if not candidates:
+                raise ValueError("training_set returned no training set")
+            for data in candidates:
+                if not isinstance(data, TrainingData):
+                    raise TypeError("training_set must return a TrainingData or a tuple of "
+                                    f"them, got {type(data).__name__}")
+                if not 0 <= data.n_prototypes <= len(data.inputs):
+                    raise ValueError(f"training_set returned n_prototypes = "
+                                     f"{data.n_prototypes} for {len(data.inputs)} rows")
             constraints = o.constraints
             if o.constraint_risk_schedule is not None:
                 risk = o.constraint_risk_schedule[min(k, len(o.constraint_risk_schedule) - 1)]
                 constraints = tuple(replace(b, risk=risk) for b in constraints)
-            search = PolicySearch(DynamicsData.from_model(model), self.policy, spec,
-                                  o.search, constraints=constraints)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", SearchWarning)  # status is recorded below
-                res = search.solve(theta, m0, s0, rng)
+            t_fit = t_search = cpu_search = 0.0
+            best = None
+            returns = []
+            for i, data in enumerate(candidates):
+                init = data.init_log_hyp
+                if init is None and o.warm_start_hyperparameters:
+                    init = log_hyp
+                t0 = time.perf_counter()
+                fitted = self._fit(data, init, model)
+                t_fit += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                cand_search = PolicySearch(DynamicsData.from_model(fitted), self.policy,
+                                           spec, o.search, constraints=constraints)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", SearchWarning)  # status recorded below
+                    cand_res = cand_search.solve(theta, m0, s0, rng)
+                t_search += time.perf_counter() - t0
+                cpu_search += cand_res.cpu_time
+                returns.append(float(cand_res.expected_return))
+                score = returns[-1] if np.isfinite(returns[-1]) else -np.inf
+                if best is None or score > best[0]:
+                    best = (score, i, data, fitted, cand_res, cand_search)
+            _, chosen, data, model, res, search = best
+            n_rows = len(data.inputs)
+            log_hyp = model.log_hyp
             theta = res.theta
-            t_search = time.perf_counter() - t0
             _, means, variances = search.return_function(theta, m0, s0)
             t0, plant_log = time.perf_counter(), {}
             X, U, R = run_episode(plant, starts, self.steps, self.controller(theta),
@@ -730,7 +763,7 @@ class Learner:
                          search_seconds=t_search, interaction_seconds=time.perf_counter() - t0,
                          search_status=res.status, states=X, actions=U, rewards=R,
                          search_iterations=res.iterations, search_evaluations=res.evaluations,
-                         search_cpu_seconds=res.cpu_time, horizon=spec.horizon,
+                         search_cpu_seconds=cpu_search, horizon=spec.horizon,
                          search_best_start=res.best_start,
                          search_initial_return=res.initial_return,
                          search_start_returns=res.start_returns,
@@ -738,7 +771,8 @@ class Learner:
                          predicted_variances=np.array(variances).T, search_trace=res.trace,
                          plant_log=plant_log, events=_events(plant),
                          search_feasible=res.feasible,
-                         search_constraint_violation=res.constraint_violation)
+                         search_constraint_violation=res.constraint_violation,
+                         candidate=chosen, candidate_returns=tuple(returns) if several else ())
         return LearningLog(plant_name=plant.name, records=records, policy=self.policy,
                            theta=theta, model=model, spec=self.spec, options=o,
                            plant_params=getattr(plant, "params", None))

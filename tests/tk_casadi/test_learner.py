@@ -239,6 +239,42 @@ def test_training_set_hook_receives_real_data_and_prototypes_are_counted(plant):
     assert log.model.n_points == 17
 
 
+def test_a_hook_offering_candidates_runs_the_most_promising_one(plant):
+    """A tuple of training sets: each is fitted and searched from the same start, and the
+    policy run is the one whose search predicts the highest return. Checked against runs
+    offered each candidate alone (same generator): their first searches end at the
+    returns the record lists, and the chosen candidate's run is the same run."""
+
+    def sets(inputs, targets):
+        real = TrainingData(inputs, targets)
+        # a candidate whose deltas are damped: another model, another predicted return
+        damped = TrainingData(np.vstack([inputs, inputs[:6] + 1e-3]),
+                              np.vstack([targets, 0.2 * targets[:6]]), n_prototypes=6)
+        return real, damped
+
+    opts = LearnerOptions(episodes=1, **SMALL)
+    both = Learner(plant, opts, training_set=lambda x, y, e: sets(x, y)).run(
+        np.random.default_rng(1))
+    rec = both.records[-1]
+    alone = [Learner(plant, opts, training_set=lambda x, y, e, i=i: sets(x, y)[i]).run(
+        np.random.default_rng(1)).records[-1] for i in range(2)]
+    assert len(rec.candidate_returns) == 2
+    assert rec.candidate_returns[0] != rec.candidate_returns[1]
+    assert rec.candidate_returns == tuple(r.predicted_return for r in alone)
+    assert rec.candidate == int(np.argmax(rec.candidate_returns))
+    chosen = alone[rec.candidate]
+    assert rec.predicted_return == max(rec.candidate_returns) == chosen.predicted_return
+    assert rec.reward == chosen.reward and rec.n_prototypes == chosen.n_prototypes
+    np.testing.assert_array_equal(rec.actions, chosen.actions)
+    assert (alone[0].candidate, alone[0].candidate_returns) == (0, ())
+    assert both.summary()[-1]["candidate"] == rec.candidate
+    with pytest.raises(ValueError, match="no training set"):
+        Learner(plant, opts, training_set=lambda x, y, e: ()).run(np.random.default_rng(1))
+    with pytest.raises(TypeError, match="TrainingData"):
+        Learner(plant, opts, training_set=lambda x, y, e: (x, y)).run(
+            np.random.default_rng(1))
+
+
 def test_record_counts_the_rows_the_model_was_fitted_on(plant):
     """A hook that keeps only some real rows: the record counts those, not all gathered."""
 
@@ -438,7 +474,7 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     expected["sparse_gp"]["gp"] = dict(expected["gp"])
     expected["search"] = {k: v for k, v in full["search"].items()
                           if k not in ("value_with_gradient", "precompute_policy",
-                                       "infeasible_start")}
+                                       "stall_relative", "infeasible_start")}
     assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5

@@ -171,7 +171,8 @@ def multi_source(quick: bool = False) -> StudyConfig:
     rows += [Row(name, name, order, f"TK multi ({rule}), 3 sources")
              for name, rule in (("tk_multi_best_fit", "best fit"),
                                 ("tk_multi_proportional", "proportional"),
-                                ("tk_multi_certainty", "certainty"))]
+                                ("tk_multi_certainty", "certainty"),
+                                ("tk_multi_optimistic", "optimistic"))]
     rows.append(Row("tk_multi_best_fit_without_0.25kg", "tk_multi_best_fit", order[:2],
                     "TK multi (best fit), without the 0.25 kg source"))
     cfg = StudyConfig(

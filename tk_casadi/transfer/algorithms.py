@@ -49,7 +49,7 @@ from tk_casadi.errors import OptionError
 from tk_casadi.gp import GPFitOptions, GPModel
 from tk_casadi.learner import TrainingData
 from tk_casadi.transfer.filters import lazaric_filter, naive_filter
-from tk_casadi.transfer.multi import generate_prototypes_multi
+from tk_casadi.transfer.multi import generate_prototypes_each, generate_prototypes_multi
 from tk_casadi.transfer.prototypes import fit_source_model, generate_prototypes
 
 __all__ = [
@@ -199,7 +199,10 @@ class MultiPrototypeSet:
     def m(self) -> int:
         return min(len(X) for X, _ in self.sources)
 
-    def __call__(self, inputs, targets, episode) -> TrainingData:
+    def __call__(self, inputs, targets, episode) -> TrainingData | tuple[TrainingData, ...]:
+        """The training set of this episode; under the ``"optimistic"`` rule one candidate
+        per source (while prototypes are due), of which the learner runs the policy that
+        its search predicts best (:class:`~tk_casadi.learner.Learner`)."""
         t0 = time.perf_counter()
         k = prototype_count(self.m, len(inputs))
         if k == 0:
@@ -209,6 +212,17 @@ class MultiPrototypeSet:
             self.f_sources = [fit_source_model(X, Y, self.gp_options, init_log_hyp=h)
                               for (X, Y), h in zip(self.sources, self.source_log_hyps,
                                                    strict=True)]
+        if self.rule == "optimistic":
+            sets = generate_prototypes_each(self.sources, inputs, targets, k,
+                                            filter=self.filter, rng=self.rng,
+                                            gp_options=self.gp_options,
+                                            f_sources=self.f_sources, scale=self.scale,
+                                            lazaric_options=self.lazaric_options)
+            # the learner searches each and runs the best; its record says which
+            self.history.append({"episode": int(episode), "k": k, "candidates": len(sets),
+                                 "loo_error": sets[0].loo_error.tolist(),
+                                 "seconds": time.perf_counter() - t0})
+            return tuple(_stack(inputs, targets, p.inputs, p.targets) for p in sets)
         protos = generate_prototypes_multi(self.sources, inputs, targets, k,
                                            rule=self.rule, filter=self.filter, rng=self.rng,
                                            gp_options=self.gp_options,
@@ -314,12 +328,15 @@ _ROWS = [
               "residual", "certainty"),
     Algorithm("tk_multi_best_fit", "TK multi (best fit)", True, "multi", "lazaric",
               "residual", "best_fit"),
+    Algorithm("tk_multi_optimistic", "TK multi (optimistic)", True, "multi", "lazaric",
+              "residual", "optimistic"),
 ]
 
 #: every algorithm by name, in table order
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in _ROWS}
 #: the rows that take several sources; the first is the default one (``DEFAULT_RULE``)
-MULTI_ROWS = ("tk_multi_best_fit", "tk_multi_proportional", "tk_multi_certainty")
+MULTI_ROWS = ("tk_multi_best_fit", "tk_multi_proportional", "tk_multi_certainty",
+              "tk_multi_optimistic")
 #: the eight rows of the paper's Table 1
 PAPER_ROWS = ("pilco", "qtl", "transfer_all", "simple_filter", "lazaric_filter", "tk_all",
               "tk_simple", "tk_laza")

@@ -52,10 +52,13 @@ from tk_casadi.gp import GPFitOptions, GPModel
 from tk_casadi.transfer.filters import check_count, check_pair, lazaric_filter, naive_filter
 from tk_casadi.transfer.prototypes import fit_difference_model, fit_source_model
 
-__all__ = ["DEFAULT_RULE", "MULTI_FILTERS", "RULES", "MultiPrototypes",
-           "generate_prototypes_multi", "loo_errors", "proportional_shares"]
+__all__ = ["DEFAULT_RULE", "MULTI_FILTERS", "RULES", "SET_RULES", "MultiPrototypes",
+           "generate_prototypes_each", "generate_prototypes_multi", "loo_errors",
+           "proportional_shares"]
 
-RULES = ("proportional", "certainty", "best_fit")
+RULES = ("proportional", "certainty", "best_fit", "optimistic")
+#: the rules that make one prototype set (``"optimistic"`` makes one per source)
+SET_RULES = ("proportional", "certainty", "best_fit")
 #: the rule of the default multi-source row (see the module docstring for the reason)
 DEFAULT_RULE = "best_fit"
 MULTI_FILTERS = ("naive", "lazaric")
@@ -141,6 +144,83 @@ def _mean_var(model: GPModel, X: np.ndarray):
     return model.predict(X)
 
 
+def _checked(sources, target_inputs, target_targets, k, filter, rng, gp_options,
+             f_sources):
+    """The checks shared by the entry points: (data, sizes, k, T, YT)."""
+    if isinstance(sources, (str, bytes)) or not isinstance(sources, Sequence) or not sources:
+        raise DataError("sources must be a non-empty sequence of (inputs, targets) pairs")
+    data = []
+    for s, pair in enumerate(sources):
+        if not isinstance(pair, Sequence) or len(pair) != 2:
+            raise DataError(f"sources[{s}] must be an (inputs, targets) pair")
+        try:
+            S, T, YS, YT = check_pair(pair[0], target_inputs, pair[1], target_targets)
+        except DataError as exc:
+            raise DataError(f"sources[{s}]: {exc}") from None
+        data.append((S, YS))
+    if filter not in MULTI_FILTERS:
+        raise OptionError(f"filter must be one of {MULTI_FILTERS}, got {filter!r}")
+    sizes = [S.shape[0] for S, _ in data]
+    k = check_count(k, min(sizes))
+    if T.shape[0] < 2:
+        raise DataError(f"the target set has {T.shape[0]} row; f_tau needs at least 2")
+    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
+        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
+    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
+        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
+    if f_sources is not None:
+        if len(f_sources) != len(data):
+            raise DataError(f"f_sources has {len(f_sources)} models for {len(data)} sources")
+        for s, (fs, (S, YS)) in enumerate(zip(f_sources, data, strict=True)):
+            if fs.input_dim != S.shape[1] or fs.output_dim != YS.shape[1]:
+                raise DataError(f"f_sources[{s}] maps {fs.input_dim} -> {fs.output_dim} "
+                                f"columns; the data have {S.shape[1]} -> {YS.shape[1]}")
+
+    return data, sizes, k, T, YT
+
+
+@dataclass(frozen=True, eq=False)
+class _Fits:
+    """Every source's model pair on the target rows so far, and their held-out errors."""
+
+    fss: tuple
+    ftaus: tuple
+    tscale: np.ndarray
+    loo: np.ndarray
+
+
+def _fit_all(data, T, YT, gp_options, f_sources) -> _Fits:
+    fss = tuple(f_sources) if f_sources is not None else tuple(
+        fit_source_model(S, YS, gp_options) for S, YS in data)
+    ftaus = tuple(fit_difference_model(fs, T, YT, gp_options) for fs in fss)
+    tscale = _target_scale(YT)
+    return _Fits(fss, ftaus, tscale, np.array([loo_errors(ft, tscale) for ft in ftaus]))
+
+
+def _assemble(fits: _Fits, X, in_src, in_idx, val_src, E: int, rule: str,
+              filter: str) -> MultiPrototypes:
+    """The prototypes at inputs ``X``, each valued by the model of its ``val_src``."""
+    Y = np.zeros((len(X), E))
+    for s in np.unique(val_src):
+        rows = val_src == s
+        Y[rows] = _mean_var(fits.fss[s], X[rows])[0] - _mean_var(fits.ftaus[s], X[rows])[0]
+    counts = np.bincount(val_src, minlength=len(fits.fss)).astype(np.int64)
+    return MultiPrototypes(inputs=X, targets=Y, input_source=in_src, input_index=in_idx,
+                           value_source=val_src, counts=counts, loo_error=fits.loo,
+                           f_sources=fits.fss, f_taus=fits.ftaus, rule=rule, filter=filter)
+
+
+def _from_shares(fits: _Fits, data, shares, T, YT, rng, scale, lazaric_options, rule: str,
+                 filter: str) -> MultiPrototypes:
+    """``shares[s]`` prototypes from source ``s``'s own rows, by its filter."""
+    picks = [_pick(filter, S, YS, T, YT, int(c), rng, scale, lazaric_options)
+             for (S, YS), c in zip(data, shares, strict=True)]
+    X = np.vstack([data[s][0][p] for s, p in enumerate(picks)]).reshape(-1, T.shape[1])
+    in_src = np.concatenate([np.full(len(p), s, dtype=np.int64) for s, p in enumerate(picks)])
+    in_idx = np.concatenate(picks).astype(np.int64)
+    return _assemble(fits, X, in_src, in_idx, in_src.copy(), YT.shape[1], rule, filter)
+
+
 def generate_prototypes_multi(sources, target_inputs, target_targets, k: int,
                               rule: str = DEFAULT_RULE, filter: str = "naive",
                               rng: np.random.Generator | None = None,
@@ -176,43 +256,13 @@ def generate_prototypes_multi(sources, target_inputs, target_targets, k: int,
         An unknown rule or filter, ``k`` outside ``[0, min m_s]``, a missing ``rng``.
     Nothing is fitted before all inputs are checked; the arrays passed in are not modified.
     """
-    if isinstance(sources, (str, bytes)) or not isinstance(sources, Sequence) or not sources:
-        raise DataError("sources must be a non-empty sequence of (inputs, targets) pairs")
-    data = []
-    for s, pair in enumerate(sources):
-        if not isinstance(pair, Sequence) or len(pair) != 2:
-            raise DataError(f"sources[{s}] must be an (inputs, targets) pair")
-        try:
-            S, T, YS, YT = check_pair(pair[0], target_inputs, pair[1], target_targets)
-        except DataError as exc:
-            raise DataError(f"sources[{s}]: {exc}") from None
-        data.append((S, YS))
-    if rule not in RULES:
-        raise OptionError(f"rule must be one of {RULES}, got {rule!r}")
-    if filter not in MULTI_FILTERS:
-        raise OptionError(f"filter must be one of {MULTI_FILTERS}, got {filter!r}")
-    sizes = [S.shape[0] for S, _ in data]
-    k = check_count(k, min(sizes))
-    if T.shape[0] < 2:
-        raise DataError(f"the target set has {T.shape[0]} row; f_tau needs at least 2")
-    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
-        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
-    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
-        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
-    if f_sources is not None:
-        if len(f_sources) != len(data):
-            raise DataError(f"f_sources has {len(f_sources)} models for {len(data)} sources")
-        for s, (fs, (S, YS)) in enumerate(zip(f_sources, data, strict=True)):
-            if fs.input_dim != S.shape[1] or fs.output_dim != YS.shape[1]:
-                raise DataError(f"f_sources[{s}] maps {fs.input_dim} -> {fs.output_dim} "
-                                f"columns; the data have {S.shape[1]} -> {YS.shape[1]}")
-
-    fss = tuple(f_sources) if f_sources is not None else tuple(
-        fit_source_model(S, YS, gp_options) for S, YS in data)
-    ftaus = tuple(fit_difference_model(fs, T, YT, gp_options) for fs in fss)
-    tscale = _target_scale(YT)
-    loo = np.array([loo_errors(ft, tscale) for ft in ftaus])
-
+    if rule not in SET_RULES:
+        raise OptionError(f"rule must be one of {SET_RULES}, got {rule!r}"
+                          + (" (the 'optimistic' rule makes one set per source: "
+                             "generate_prototypes_each)" if rule == "optimistic" else ""))
+    data, sizes, k, T, YT = _checked(sources, target_inputs, target_targets, k, filter, rng,
+                                     gp_options, f_sources)
+    fits = _fit_all(data, T, YT, gp_options, f_sources)
     if rule == "certainty":
         pool = np.vstack([S for S, _ in data])
         pool_y = np.vstack([YS for _, YS in data])
@@ -222,26 +272,40 @@ def generate_prototypes_multi(sources, target_inputs, target_targets, k: int,
         X = pool[idx]
         in_src = origin[idx]
         in_idx = idx - offset[in_src]
-        var = np.stack([(_mean_var(ft, X)[1] / tscale**2).sum(axis=1) for ft in ftaus])
+        var = np.stack([(_mean_var(ft, X)[1] / fits.tscale**2).sum(axis=1)
+                        for ft in fits.ftaus])
         val_src = np.argmin(var, axis=0).astype(np.int64)  # ties: the earlier source
+        return _assemble(fits, X, in_src, in_idx, val_src, YT.shape[1], rule, filter)
+    if rule == "proportional":
+        shares = proportional_shares(k, sizes)
     else:
-        if rule == "proportional":
-            shares = proportional_shares(k, sizes)
-        else:
-            shares = np.zeros(len(data), dtype=np.int64)
-            shares[int(np.argmin(loo))] = k  # ties: the earlier source
-        picks = [_pick(filter, S, YS, T, YT, int(c), rng, scale, lazaric_options)
-                 for (S, YS), c in zip(data, shares, strict=True)]
-        X = np.vstack([data[s][0][p] for s, p in enumerate(picks)]).reshape(-1, T.shape[1])
-        in_src = np.concatenate([np.full(len(p), s, dtype=np.int64)
-                                 for s, p in enumerate(picks)])
-        in_idx = np.concatenate(picks).astype(np.int64)
-        val_src = in_src.copy()
-    Y = np.zeros((len(X), YT.shape[1]))
-    for s in np.unique(val_src):
-        rows = val_src == s
-        Y[rows] = _mean_var(fss[s], X[rows])[0] - _mean_var(ftaus[s], X[rows])[0]
-    counts = np.bincount(val_src, minlength=len(data)).astype(np.int64)
-    return MultiPrototypes(inputs=X, targets=Y, input_source=in_src, input_index=in_idx,
-                           value_source=val_src, counts=counts, loo_error=loo,
-                           f_sources=fss, f_taus=ftaus, rule=rule, filter=filter)
+        shares = np.zeros(len(data), dtype=np.int64)
+        shares[int(np.argmin(fits.loo))] = k  # ties: the earlier source
+    return _from_shares(fits, data, shares, T, YT, rng, scale, lazaric_options, rule, filter)
+
+
+def generate_prototypes_each(sources, target_inputs, target_targets, k: int,
+                             filter: str = "naive", rng: np.random.Generator | None = None,
+                             gp_options: GPFitOptions | None = None, *,
+                             f_sources: Sequence[GPModel] | None = None, scale=None,
+                             lazaric_options: dict | None = None) -> tuple[MultiPrototypes, ...]:
+    """One set of ``k`` prototypes per source, from one fit of every ``f_tau_s``.
+
+    Set ``s`` is what the single-source residual row on source ``s`` uses: its filter's
+    ``k`` rows of source ``s``, valued by ``f_source_s - f_tau_s``; every set records all
+    sources' held-out errors and has ``rule == "optimistic"``. These are the candidates of
+    the ``"optimistic"`` rule (the learner searches a policy on each and runs the one whose
+    model promises the highest return, :class:`~tk_casadi.transfer.algorithms.MultiPrototypeSet`).
+    The filter's draws are made from ``rng`` in source order. Arguments, checks and
+    errors as :func:`generate_prototypes_multi`, without ``rule``.
+    """
+    data, _, k, T, YT = _checked(sources, target_inputs, target_targets, k, filter, rng,
+                                 gp_options, f_sources)
+    fits = _fit_all(data, T, YT, gp_options, f_sources)
+    sets = []
+    for s in range(len(data)):
+        shares = np.zeros(len(data), dtype=np.int64)
+        shares[s] = k
+        sets.append(_from_shares(fits, data, shares, T, YT, rng, scale, lazaric_options,
+                                 "optimistic", filter))
+    return tuple(sets)

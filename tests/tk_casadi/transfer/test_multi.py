@@ -16,7 +16,8 @@ from tk_casadi.transfer.algorithms import MULTI_ROWS, MultiPrototypeSet, get_alg
 from tk_casadi.transfer.filters import naive_filter
 from tk_casadi.transfer.multi import (
     DEFAULT_RULE,
-    RULES,
+    SET_RULES,
+    generate_prototypes_each,
     generate_prototypes_multi,
     loo_errors,
     proportional_shares,
@@ -142,7 +143,7 @@ def test_best_fit_rule_uses_the_leave_one_out_error_and_picks_the_exact_source()
     assert DEFAULT_RULE == "best_fit" and MULTI_ROWS[0] == "tk_multi_best_fit"
 
 
-@pytest.mark.parametrize("rule", RULES)
+@pytest.mark.parametrize("rule", SET_RULES)
 @pytest.mark.parametrize("filt", ["naive", "lazaric"])
 def test_with_one_source_every_rule_is_the_single_source_residual_reading(rule, filt):
     sources, T, YT = _problem(offsets=(0.5, 0.0))
@@ -156,6 +157,33 @@ def test_with_one_source_every_rule_is_the_single_source_residual_reading(rule, 
     np.testing.assert_array_equal(multi.input_index, single.source_indices)
     np.testing.assert_array_equal(multi.inputs, single.inputs)
     np.testing.assert_array_equal(multi.targets, single.targets)
+
+
+@pytest.mark.parametrize("filt", ["naive", "lazaric"])
+def test_each_sources_set_is_that_sources_single_residual_reading(filt):
+    """The optimistic rule's candidates: set s is the single-source residual row's
+    prototypes on source s (its filter's rows of s, valued by f_source_s - f_tau_s), with
+    the filter's draws made in source order from one generator."""
+    sources, T, YT = _problem(offsets=(0.5, 0.0, 1.5), m=(41, 33, 37))
+    fss = [fit_source_model(X, Y) for X, Y in sources]
+    sets = generate_prototypes_each(sources, T, YT, 20, filter=filt,
+                                    rng=np.random.default_rng(4), f_sources=fss)
+    rng = np.random.default_rng(4)
+    assert len(sets) == 3
+    for s, ((X, Y), fs, P) in enumerate(zip(sources, fss, sets, strict=True)):
+        single = generate_prototypes(X, Y, T, YT, 20, filter=filt, rng=rng,
+                                     reading="residual", f_source=fs)
+        np.testing.assert_array_equal(P.inputs, single.inputs)
+        np.testing.assert_array_equal(P.targets, single.targets)
+        assert P.rule == "optimistic" and P.counts.tolist() == [20 * (i == s) for i in range(3)]
+        assert (P.input_source == s).all() and (P.value_source == s).all()
+    best = generate_prototypes_multi(sources, T, YT, 20, rule="best_fit", filter="naive",
+                                     f_sources=fss)
+    np.testing.assert_array_equal(sets[0].loo_error, best.loo_error)
+    with pytest.raises(ValueError, match="generate_prototypes_each"):
+        generate_prototypes_multi(sources, T, YT, 5, rule="optimistic")
+    with pytest.raises(ValueError, match="k"):
+        generate_prototypes_each(sources, T, YT, 34)  # the smallest source has 33 rows
 
 
 @pytest.mark.parametrize("rule", ["certainty", "best_fit"])
@@ -214,6 +242,14 @@ def test_the_multi_hook_keeps_the_smallest_sources_m_rows_and_records_its_choice
     hook(T, YT, 5)
     assert hook.f_sources is first   # fitted once per run
     assert get_algorithm("tk_multi_certainty").multi_source
+    # the optimistic rule offers one candidate per source while prototypes are due
+    opt = MultiPrototypeSet(sources, "naive", "optimistic", np.random.default_rng(0))
+    cands = opt(T, YT, 1)
+    assert len(cands) == 2 and [c.n_prototypes for c in cands] == [18, 18]
+    np.testing.assert_array_equal(cands[0].inputs[:12], T)
+    assert opt.history[0]["candidates"] == 2 and len(opt.history[0]["loo_error"]) == 2
+    full = np.vstack([T] * 3)
+    assert not isinstance(opt(full, np.vstack([YT] * 3), 2), tuple)  # no prototype due
     with pytest.raises(ValueError, match="takes one source"):
         get_algorithm("tk_laza_residual").training_set([object(), object()],
                                                        np.random.default_rng(0))
