@@ -27,6 +27,14 @@ prototypes comes from:
     prototype-error study in ``docs/transfer.md``). In-sample errors would not do:
     ``f_tau_s`` is fitted on those very rows.
 
+``"optimistic"``
+    one candidate set per source (:func:`generate_prototypes_each`: source ``s``'s own
+    ``k`` prototypes, as its single-source row would have them); the learner searches a
+    policy on each candidate and runs the one whose model promises the highest return.
+    A source that over-promises is corrected by the episode its policy produces (real
+    rows where it was wrong). It costs one fit and one search per source per episode
+    while prototypes are due.
+
 Why ``best_fit`` by default: it is the only rule that judges a source by data the source
 model has not seen, so a source that does not fit the target loses to one that does as
 soon as the target rows tell them apart, however many rows or however confident a
