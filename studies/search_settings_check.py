@@ -21,6 +21,12 @@ paired statistics). The issue's criterion: the new mean R lies within the old se
 interval or above it.
 
     python studies/search_settings_check.py --new results/cartpole_x2_new --old results/old_settings
+
+``--old`` may also be a study folder (one with a ``study.json``), to pair two settings
+that both ran as studies, e.g. a candidate default against today's:
+
+    python studies/search_settings_check.py --new results/cartpole_x2_rel \
+        --old results/cartpole_x2_new
 """
 
 from __future__ import annotations
@@ -82,13 +88,16 @@ def old_runs(folder: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--new", required=True, type=Path, help="study folder (new defaults)")
-    ap.add_argument("--old", required=True, type=Path, help="folder of bench_run --json files")
+    ap.add_argument("--old", required=True, type=Path,
+                    help="folder of bench_run --json files, or a study folder")
     ap.add_argument("--target", default="x2")
     args = ap.parse_args(argv)
     for p in (args.new, args.old):
         if not p.is_dir():
             ap.error(f"{p}: no such folder")
-    new, old = new_runs(args.new, args.target), old_runs(args.old)
+    new = new_runs(args.new, args.target)
+    old = (new_runs(args.old, args.target) if (args.old / "study.json").is_file()
+           else old_runs(args.old))
     status = 0
     for algo in sorted({a for a, _ in new} | {a for a, _ in old}):
         seeds = sorted(s for a, s in new if a == algo and (a, s) in old)

@@ -457,6 +457,16 @@ def test_search_settings_check_pairs_runs_by_their_first_episode(tmp_path, capsy
     (new / "runs" / "x2" / "pilco_seed0.json").write_text(json.dumps(bad))
     with pytest.raises(SystemExit, match="does not match its hash"):
         main(["--new", str(new), "--old", str(old)])
+    # --old as a study folder (it has a study.json): its run files are read as the new ones
+    other, _ = _settings_check_folders(tmp_path / "c", first_old=0.5)
+    rec = json.loads((other / "runs" / "x2" / "pilco_seed0.json").read_text())
+    rec["rewards"] = [0.5, 12.0, 21.0]
+    (other / "runs" / "x2" / "pilco_seed0.json").write_text(json.dumps(rec))
+    (other / "study.json").write_text("{}")
+    new, _ = _settings_check_folders(tmp_path / "d", first_old=0.5)
+    capsys.readouterr()
+    assert main(["--new", str(new), "--old", str(other)]) == 0
+    assert "| 0 | 33.5 | 30.5 | -3.0 | yes |" in capsys.readouterr().out
 
 
 def test_constrained_swingup_pairs_the_success_rates_by_seed():
