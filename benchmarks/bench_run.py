@@ -37,7 +37,8 @@ gradient's). Then the run's rewards, so that a change in the learning shows at o
 
 ``--settings before`` runs the search and GP settings the library had before issue 22
 (``scalar1`` L-BFGS scaling, no stall stop, FITC with 300 inducing inputs from 301 rows),
-for before/after comparisons on the same seeds.
+for before/after comparisons on the same seeds; ``--settings scalar1`` and ``--settings
+no-stall`` revert one of those levers alone.
 
     python -m benchmarks.bench_run                          # 3 cart-pole x2 runs, seed 0
     python -m benchmarks.bench_run --algorithms pilco --seeds 0 1 2
@@ -84,6 +85,12 @@ PARTS = ("search", "build", "fit", "proto", "rest")
 #: the settings before issue 22, as changes of a run's LearnerOptions
 BEFORE = {"search": {"lbfgs_initialization": "scalar1", "stall_iterations": 0},
           "learner": {"max_full_points": 300, "n_inducing": 300}}
+#: ``--settings``: the library's defaults, those before issue 22, or the defaults with one
+#: of its levers reverted (to tell which lever changed a run)
+SETTINGS = {"default": {"search": {}, "learner": {}},
+            "before": BEFORE,
+            "scalar1": {"search": {"lbfgs_initialization": "scalar1"}, "learner": {}},
+            "no-stall": {"search": {"stall_iterations": 0}, "learner": {}}}
 
 
 def _cpu() -> float:
@@ -258,10 +265,10 @@ def instrumented():
 
 
 def apply_settings(opts: LearnerOptions, settings: str) -> LearnerOptions:
-    if settings == "default":
-        return opts
-    search = dataclasses.replace(opts.search, **BEFORE["search"])
-    return dataclasses.replace(opts, search=search, **BEFORE["learner"])
+    """``opts`` with the changes of ``SETTINGS[settings]``."""
+    change = SETTINGS[settings]
+    search = dataclasses.replace(opts.search, **change["search"])
+    return dataclasses.replace(opts, search=search, **change["learner"])
 
 
 def run_one(plant, source: SourceArtifact, algorithm: str, episodes: int, seed: int,
@@ -458,8 +465,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--algorithms", nargs="+",
                     default=["pilco", "tk_simple_residual", "tk_all"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--settings", choices=("default", "before"), default="default",
-                    help="the library's settings, or those before issue 22")
+    ap.add_argument("--settings", choices=tuple(SETTINGS), default="default",
+                    help="the library's settings, those before issue 22, or the defaults "
+                         "with the L-BFGS scaling (scalar1) or the stall stop (no-stall) "
+                         "of before")
     ap.add_argument("--helicopter", action="store_true",
                     help="also one quadcopter -> helicopter tk_simple run")
     ap.add_argument("--helicopter-only", action="store_true", help="only that run")

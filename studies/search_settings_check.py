@@ -72,14 +72,15 @@ def new_runs(folder: Path, target: str) -> dict:
     return runs
 
 
-def old_runs(folder: Path) -> dict:
-    """``{(algorithm, seed): rewards}`` from ``bench_run --json`` files (finished ones)."""
+def old_runs(folder: Path, settings: str = "before") -> dict:
+    """``{(algorithm, seed): rewards}`` from ``bench_run --json`` files (finished ones),
+    all made with ``bench_run --settings SETTINGS``."""
     runs = {}
     for path in sorted(folder.glob("*_seed*.json")):
         data = json.loads(path.read_text())
-        if data.get("settings") != "before":
+        if data.get("settings") != settings:
             raise SystemExit(f"{path}: made with settings {data.get('settings')!r}, "
-                             f"not 'before'")
+                             f"not {settings!r}")
         for run in data["runs"]:
             runs[(run["algorithm"], int(run["seed"]))] = [float(r) for r in run["rewards"]]
     return runs
@@ -91,13 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--old", required=True, type=Path,
                     help="folder of bench_run --json files, or a study folder")
     ap.add_argument("--target", default="x2")
+    ap.add_argument("--old-settings", default="before",
+                    help="the bench_run --settings the --old files were made with")
     args = ap.parse_args(argv)
     for p in (args.new, args.old):
         if not p.is_dir():
             ap.error(f"{p}: no such folder")
     new = new_runs(args.new, args.target)
     old = (new_runs(args.old, args.target) if (args.old / "study.json").is_file()
-           else old_runs(args.old))
+           else old_runs(args.old, args.old_settings))
     status = 0
     for algo in sorted({a for a, _ in new} | {a for a, _ in old}):
         seeds = sorted(s for a, s in new if a == algo and (a, s) in old)

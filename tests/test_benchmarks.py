@@ -99,3 +99,26 @@ def test_bench_run_quick(tmp_path):
     assert "search CPU / own evaluations" in out and "r+g cost s" in out
     assert "helicopter source: stand-in, m = 20 rows" in out and "FAILED" not in out
     assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
+
+
+def test_bench_run_settings_revert_exactly_their_levers():
+    """--settings: 'before' reverts every lever of issue 22, 'scalar1' and 'no-stall' one
+    each, 'default' none; nothing else of the options changes."""
+    import dataclasses
+    import importlib
+
+    from tk_casadi.learner import LearnerOptions
+
+    bench = importlib.import_module("benchmarks.bench_run")
+    base = LearnerOptions()
+    assert bench.apply_settings(base, "default") == base
+    one = bench.apply_settings(base, "scalar1")
+    assert one == dataclasses.replace(base, search=dataclasses.replace(
+        base.search, lbfgs_initialization="scalar1"))
+    assert bench.apply_settings(base, "no-stall").search == dataclasses.replace(
+        base.search, stall_iterations=0)
+    before = bench.apply_settings(base, "before")
+    assert (before.search.lbfgs_initialization, before.search.stall_iterations,
+            before.max_full_points, before.n_inducing) == ("scalar1", 0, 300, 300)
+    assert dataclasses.replace(before, search=base.search, max_full_points=base.max_full_points,
+                               n_inducing=base.n_inducing) == base
