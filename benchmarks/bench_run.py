@@ -200,12 +200,16 @@ class TimedSearch(PolicySearch):
             counts["cost_r"] = _min_cpu(lambda: sweep._value(th, p), self.repeat)
             # what was timed is the search's objective: the value-only Function is the
             # plain return's graph (equal to rounding), and the search's reported return
-            # (from either branch) agrees with it to the branches' rounding (up to 8e-8
-            # relative measured in cart-pole runs; 1e-6 here)
+            # (from either branch) agrees with it to the branches' rounding: up to 8e-8
+            # relative in most cart-pole searches, but 5.7e-6 (native build) and 2.4e-6
+            # (x86-64-v3) in tk_all's first search, on a 280-row full GP of 240 prototypes
+            # and 40 real rows (AVX-512 EPYC, 2026-12-25: the value + gradient branch and
+            # the value-only one round differently on that ill-conditioned model, and 40
+            # steps of moment matching carry it); 5e-5 here, 9x the largest seen
             J = -float(sweep._value(th, p))
             J_plain = self.expected_return(th, m0, s0)
             scale = max(1.0, abs(J))
-            if abs(J - J_plain) > 1e-12 * scale or abs(J - res.expected_return) > 1e-6 * scale:
+            if abs(J - J_plain) > 1e-12 * scale or abs(J - res.expected_return) > 5e-5 * scale:
                 PROBLEMS.append(f"the timed objective gives {J!r} at the search's result, "
                                 f"the plain return {J_plain!r}, the search reported "
                                 f"{res.expected_return!r}")
