@@ -38,7 +38,8 @@ gradient's). Then the run's rewards, so that a change in the learning shows at o
 ``--settings before`` runs the search and GP settings the library had before issue 22
 (``scalar1`` L-BFGS scaling, no stall stop, FITC with 300 inducing inputs from 301 rows),
 for before/after comparisons on the same seeds; ``--settings scalar1`` and ``--settings
-no-stall`` revert one of those levers alone.
+no-stall`` revert one of those levers alone, ``--settings absolute-stall`` the relative
+stall rule (``SearchOptions.stall_relative``, the defaults of before it).
 
     python -m benchmarks.bench_run                          # 3 cart-pole x2 runs, seed 0
     python -m benchmarks.bench_run --algorithms pilco --seeds 0 1 2
@@ -90,7 +91,8 @@ BEFORE = {"search": {"lbfgs_initialization": "scalar1", "stall_iterations": 0},
 SETTINGS = {"default": {"search": {}, "learner": {}},
             "before": BEFORE,
             "scalar1": {"search": {"lbfgs_initialization": "scalar1"}, "learner": {}},
-            "no-stall": {"search": {"stall_iterations": 0}, "learner": {}}}
+            "no-stall": {"search": {"stall_iterations": 0}, "learner": {}},
+            "absolute-stall": {"search": {"stall_relative": 0.0}, "learner": {}}}
 
 
 def _cpu() -> float:
@@ -472,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", choices=tuple(SETTINGS), default="default",
                     help="the library's settings, those before issue 22, or the defaults "
                          "with the L-BFGS scaling (scalar1) or the stall stop (no-stall) "
-                         "of before")
+                         "of before, or with the stall stop's absolute tolerance alone "
+                         "(absolute-stall: the defaults before the relative rule)")
     ap.add_argument("--helicopter", action="store_true",
                     help="also one quadcopter -> helicopter tk_simple run")
     ap.add_argument("--helicopter-only", action="store_true", help="only that run")

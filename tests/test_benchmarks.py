@@ -117,6 +117,8 @@ def test_bench_run_settings_revert_exactly_their_levers():
         base.search, lbfgs_initialization="scalar1"))
     assert bench.apply_settings(base, "no-stall").search == dataclasses.replace(
         base.search, stall_iterations=0)
+    assert bench.apply_settings(base, "absolute-stall").search == dataclasses.replace(
+        base.search, stall_relative=0.0) != base.search
     before = bench.apply_settings(base, "before")
     assert (before.search.lbfgs_initialization, before.search.stall_iterations,
             before.max_full_points, before.n_inducing) == ("scalar1", 0, 300, 300)

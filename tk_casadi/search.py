@@ -108,10 +108,11 @@ class SearchOptions:
     stall_relative : float
         The same as a fraction of the best predicted return so far: progress over the
         window is an improvement of more than ``max(stall_tolerance, stall_relative *
-        |best return|)``. 0 (the default): the absolute tolerance alone. ``5e-3`` stops a
-        search at a return of 25 once it gains less than 0.125 in 25 iterations, about the
-        model's own error on the return of the policy it then runs (issue 22, measured in
-        ``docs/pilco_engine.md``).
+        |best return|)`` (0: the absolute tolerance alone). Default 5e-3: a search at a
+        return of 25 stops once it gains less than 0.125 in 25 iterations, less than the
+        model's own error on the return of the policy it then runs. On the cart-pole x2
+        runs it cut the searches' iterations by 35-40 % and a run's CPU by a quarter to a
+        third, with the learning as good or better at 10 seeds (``docs/pilco_engine.md``).
     random_start_margin : float
         A solve from a random start replaces the warm start's result only when its
         predicted return is higher by more than this fraction of the warm start's (0: any
@@ -187,7 +188,7 @@ class SearchOptions:
     workers: int = 1
     stall_iterations: int = 25
     stall_tolerance: float = 1e-2
-    stall_relative: float = 0.0
+    stall_relative: float = 5e-3
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
     lbfgs_initialization: str = "scalar2"

@@ -472,9 +472,12 @@ def test_options_identity_leaves_out_later_options_at_their_default():
     expected = {k: v for k, v in full.items() if k not in LATER_OPTIONS}
     expected["gp"] = {k: v for k, v in full["gp"].items() if k != "hessian"}
     expected["sparse_gp"]["gp"] = dict(expected["gp"])
+    # a later search option is left out at the value old files had, not at its default
+    # (the relative stall rule's default, 5e-3, is not the 0 of the files before it)
     expected["search"] = {k: v for k, v in full["search"].items()
-                          if k not in ("value_with_gradient", "precompute_policy",
-                                       "stall_relative", "infeasible_start")}
+                          if LATER_OPTIONS.get(f"search.{k}", object()) != v
+                          and k != "infeasible_start"}
+    assert "stall_relative" in expected["search"] and "precompute_policy" not in expected["search"]
     assert base.identity() == expected
     wide = LearnerOptions(planning_std_scale=1.5)
     assert wide.identity()["planning_std_scale"] == 1.5

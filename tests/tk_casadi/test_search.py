@@ -272,7 +272,8 @@ def test_stall_stop_ends_where_the_trace_says(problem):
     k, tol = 3, 0.05
     stop = next(i for i in range(k, len(best)) if best[i] - best[i - k] < tol)
     assert stop < 20  # the criterion fires inside the budget on this problem
-    opts = SearchOptions(max_iter=20, stall_iterations=k, stall_tolerance=tol)
+    opts = SearchOptions(max_iter=20, stall_iterations=k, stall_tolerance=tol,
+                         stall_relative=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SearchWarning)  # a stall is a normal end
         res = PolicySearch(data, policy, spec, opts).solve(theta0, M0, S0)
