@@ -424,6 +424,41 @@ def test_multi_source_rows_against_the_single_sources_are_the_hand_computed_ones
     assert "| TK_laza (residual) from 0.25 kg |" in (tmp_path / "table.md").read_text()
 
 
+def test_the_report_says_where_each_multi_source_rows_prototypes_came_from(tmp_path):
+    """Prototypes per source from the hook's records (rules that make one set), episodes
+    per source's candidate from the episode records (the optimistic rule), summed over
+    the compared seeds; order of the row's sources (1.0, 0.5, 0.25 kg)."""
+    import dataclasses
+
+    from tk_casadi.study.report import multi_source_comparisons, sources_used
+
+    single = {f"tk_laza_residual_{k}kg": [10] * 7 for k in ("0.25", "0.5", "1.0")}
+    res = _multi_result(tmp_path, {**single, "tk_multi_best_fit": [12] * 7,
+                                   "tk_multi_optimistic": [11] * 7})
+    for s in range(7):
+        key = ("pole1.5", "tk_multi_best_fit", s)
+        res.runs[key] = dataclasses.replace(res.runs[key], prototypes=[
+            {"episode": 1, "k": 20, "counts": [20, 0, 0]},
+            {"episode": 2, "k": 10, "counts": [0, 10 if s < 3 else 0, 0 if s < 3 else 10]},
+            {"episode": 3, "k": 0, "seconds": 0.0}])
+        key = ("pole1.5", "tk_multi_optimistic", s)
+        res.runs[key] = dataclasses.replace(res.runs[key], episodes=[
+            {}, {"candidate": s % 3, "candidate_returns": [1.0, 2.0, 3.0]},
+            {"candidate": 0, "candidate_returns": []}])
+    seeds = list(range(7))
+    assert sources_used(res, "pole1.5", "tk_multi_best_fit", seeds) == (
+        "prototypes pole1.0 140, pole0.5 30, pole0.25 40")
+    assert sources_used(res, "pole1.5", "tk_multi_optimistic", seeds) == (
+        "episodes run on each source's candidate pole1.0 3, pole0.5 2, pole0.25 2")
+    assert sources_used(res, "pole1.5", "tk_multi_optimistic", [1]) == (
+        "episodes run on each source's candidate pole1.0 0, pole0.5 1, pole0.25 0")
+    assert multi_source_comparisons(res)[("pole1.5", "tk_multi_optimistic")]["seeds"] == seeds
+    write_outputs(res, LearnerOptions())
+    report = (tmp_path / "report.md").read_text()
+    assert ("TK multi (optimistic), 3 sources: episodes run on each source's candidate "
+            "pole1.0 3, pole0.5 2, pole0.25 2") in report
+
+
 def test_a_study_without_multi_source_rows_writes_no_multi_source_file(result, tmp_path):
     from tk_casadi.study.report import multi_source_comparisons
 

@@ -455,7 +455,39 @@ def multi_source_tables(result, comparisons: dict, target) -> list[str]:
     first = next(iter(mine.values()))
     lines += ["", "Mean R of the single-source rows on those seeds: " + ", ".join(
         f"{_label(a, cfg)} {v:.1f}" for a, v in first["single_means"].items()) + "."]
+    used = [f"{_label(m, cfg)}: {text}" for m, c in mine.items()
+            if (text := sources_used(result, target.name, m, c["seeds"]))]
+    if used:
+        lines += ["", "Where the multi-source rows' prototypes came from (over those seeds "
+                  "and every episode with prototypes): " + "; ".join(used) + "."]
     return lines
+
+
+def sources_used(result, target: str, row: str, seeds) -> str:
+    """What a multi-source row took from each of its sources over ``seeds``: prototypes
+    per source (summed over the episodes' draws) for the rules that make one set, the
+    episodes whose policy was searched on each source's candidate for ``"optimistic"``;
+    "" when the run files record neither."""
+    cfg = result.config
+    names = cfg.row(row).sources
+    counts = np.zeros(len(names), dtype=np.int64)
+    episodes = np.zeros(len(names), dtype=np.int64)
+    for s in seeds:
+        run = result.runs.get((target, row, s))
+        if run is None:
+            continue
+        for h in run.prototypes or []:
+            if len(h.get("counts", ())) == len(names):
+                counts += np.asarray(h["counts"], dtype=np.int64)
+        for e in run.episodes or []:
+            if len(e.get("candidate_returns") or ()) == len(names):
+                episodes[int(e["candidate"])] += 1
+    if episodes.any():
+        return "episodes run on each source's candidate " + ", ".join(
+            f"{n} {c}" for n, c in zip(names, episodes, strict=True))
+    if counts.any():
+        return "prototypes " + ", ".join(f"{n} {c}" for n, c in zip(names, counts, strict=True))
+    return ""
 
 
 def _L_text(value: int | None, learned: bool, known: bool) -> str:
