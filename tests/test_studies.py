@@ -301,7 +301,7 @@ def test_multi_source_study_quick_runs_every_row_on_its_sources(tmp_path):
 
     cfg = get_study("multi_source")
     assert "rows" not in get_study("cartpole").to_dict()   # other studies' hashes unchanged
-    assert cfg.algorithms[0] == "pilco" and len(cfg.algorithms) == 8
+    assert cfg.algorithms[0] == "pilco" and len(cfg.algorithms) == 9
     assert cfg.select(algorithms=["pilco", "tk_multi_best_fit"]).rows[1].sources == (
         "pole1.0", "pole0.5", "pole0.25")
     with pytest.raises(ValueError, match="no row"):
@@ -313,7 +313,7 @@ def test_multi_source_study_quick_runs_every_row_on_its_sources(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     runs = list((out / "runs").rglob("*_seed0.json"))
-    assert len(runs) == 2 * 8
+    assert len(runs) == 2 * 9
     rec = json.loads((out / "runs" / "pole2" / "tk_multi_best_fit_seed0.json").read_text())
     assert rec["config"]["row"] == "tk_multi_best_fit" and rec["algorithm"] == "tk_multi_best_fit"
     assert [s["m"] for s in rec["config"]["source"]["sources"]] == [60, 60, 60]
@@ -327,11 +327,17 @@ def test_multi_source_study_quick_runs_every_row_on_its_sources(tmp_path):
         assert (out / f).stat().st_size > 0
     # one seed: the comparisons are there, each with too few seeds for an interval
     several = (out / "multi_source.csv").read_text().splitlines()
-    assert len(several) == 1 + 2 * (4 * 2 + 1)   # per target: 4 rows x 2, and one subset
+    assert len(several) == 1 + 2 * (5 * 2 + 1)   # per target: 5 rows x 2, and one subset
     assert all("too few seeds" in line for line in several[1:])
     assert "## Several sources against one" in (out / "report.md").read_text()
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    assert again.returncode == 0 and "reusing 16 finished run(s)" in again.stdout
+    assert again.returncode == 0 and "reusing 18 finished run(s)" in again.stdout
+    # the optimistic row searched one candidate per source while prototypes were due
+    opt = json.loads((out / "runs" / "pole2" / "tk_multi_optimistic_seed0.json").read_text())
+    first = opt["episodes"][1]
+    assert len(first["candidate_returns"]) == 3
+    assert first["candidate"] == int(np.argmax(first["candidate_returns"]))
+    assert "episodes run on each source's candidate" in (out / "report.md").read_text()
 
 
 def test_prototype_error_multi_runs_for_one_seed():
