@@ -40,7 +40,7 @@ from tk_casadi.study.catalog import MULTI_SOURCES  # noqa: E402
 from tk_casadi.transfer import fit_source_model, generate_prototypes, load_source  # noqa: E402
 from tk_casadi.transfer.algorithms import prototype_count  # noqa: E402
 from tk_casadi.transfer.artifact import shipped_source  # noqa: E402
-from tk_casadi.transfer.multi import RULES, generate_prototypes_multi  # noqa: E402
+from tk_casadi.transfer.multi import SET_RULES, generate_prototypes_multi  # noqa: E402
 
 ORDER = ("1.0", "0.5", "0.25")   # as the study's multi-source rows: nearest first
 #: upright within acos(0.9) = 25.8 degrees: cos(theta) below this (upright is theta = pi)
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                                         reading="residual", f_source=fss[key])
                 rows.setdefault(f"single source {key} kg", []).append(
                     score(P.targets, truth[key][P.source_indices], scale))
-            for name, keys, rule in [(f"3 sources, {r}", ORDER, r) for r in RULES] + [
+            for name, keys, rule in [(f"3 sources, {r}", ORDER, r) for r in SET_RULES] + [
                     ("2 sources (without 0.25 kg), best_fit", ORDER[:2], "best_fit")]:
                 P = generate_prototypes_multi(
                     [(srcs[q].inputs, srcs[q].targets) for q in keys], Z, Y, k, rule=rule,
