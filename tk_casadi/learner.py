@@ -504,7 +504,8 @@ class Learner:
     training_set : optional hook ``(real_inputs, real_targets, episode) -> TrainingData``,
         or a tuple of candidate ``TrainingData``: each is fitted and searched from the same
         warm start, and the policy whose search ends with the highest predicted return
-        runs (ties: the earlier candidate); the record says which
+        runs (a feasible one first, under constraints; ties: the earlier candidate); the
+        record says which
     on_episode : optional callback receiving each :class:`EpisodeRecord` (progress display)
     """
 
@@ -745,7 +746,9 @@ class Learner:
                 t_search += time.perf_counter() - t0
                 cpu_search += cand_res.cpu_time
                 returns.append(float(cand_res.expected_return))
-                score = returns[-1] if np.isfinite(returns[-1]) else -np.inf
+                # a feasible result beats an infeasible one (constraints), then the return
+                score = (bool(cand_res.feasible),
+                         returns[-1] if np.isfinite(returns[-1]) else -np.inf)
                 if best is None or score > best[0]:
                     best = (score, i, data, fitted, cand_res, cand_search)
             _, chosen, data, model, res, search = best
