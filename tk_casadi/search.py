@@ -109,7 +109,7 @@ class SearchOptions:
         The same as a fraction of the best predicted return so far: progress over the
         window is an improvement of more than ``max(stall_tolerance, stall_relative *
         |best return|)`` (0: the absolute tolerance alone). Default 5e-3: a search at a
-        return of 25 stops once it gains less than 0.125 in 25 iterations, less than the
+        return of 25 stops once it gains less than 0.125 in 25 iterations, about the
         model's own error on the return of the policy it then runs. On the cart-pole x2
         runs it cut the searches' iterations by 35-40 % and a run's CPU by a quarter to a
         third, with the learning as good or better at 10 seeds (``docs/pilco_engine.md``).
