@@ -55,10 +55,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tk_casadi.errors import DataError, OptionError, OptionTypeError
+from tk_casadi.errors import DataError, OptionError
 from tk_casadi.gp import GPFitOptions, GPModel
 from tk_casadi.transfer.filters import check_count, check_pair, lazaric_filter, naive_filter
-from tk_casadi.transfer.prototypes import fit_difference_model, fit_source_model
+from tk_casadi.transfer.prototypes import (
+    check_fit_settings,
+    fit_difference_model,
+    fit_source_model,
+)
 
 __all__ = ["DEFAULT_RULE", "MULTI_FILTERS", "RULES", "SET_RULES", "MultiPrototypes",
            "generate_prototypes_each", "generate_prototypes_multi", "loo_errors",
@@ -170,12 +174,7 @@ def _checked(sources, target_inputs, target_targets, k, filter, rng, gp_options,
         raise OptionError(f"filter must be one of {MULTI_FILTERS}, got {filter!r}")
     sizes = [S.shape[0] for S, _ in data]
     k = check_count(k, min(sizes))
-    if T.shape[0] < 2:
-        raise DataError(f"the target set has {T.shape[0]} row; f_tau needs at least 2")
-    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
-        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
-    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
-        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
+    check_fit_settings(T, filter, rng, gp_options, "f_tau")
     if f_sources is not None:
         if len(f_sources) != len(data):
             raise DataError(f"f_sources has {len(f_sources)} models for {len(data)} sources")
@@ -183,7 +182,6 @@ def _checked(sources, target_inputs, target_targets, k, filter, rng, gp_options,
             if fs.input_dim != S.shape[1] or fs.output_dim != YS.shape[1]:
                 raise DataError(f"f_sources[{s}] maps {fs.input_dim} -> {fs.output_dim} "
                                 f"columns; the data have {S.shape[1]} -> {YS.shape[1]}")
-
     return data, sizes, k, T, YT
 
 

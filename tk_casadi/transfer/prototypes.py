@@ -133,6 +133,18 @@ def _mean_var(model: GPModel, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.maximum(var, 0.0)
 
 
+def check_fit_settings(T: np.ndarray, filter: str, rng, gp_options, model: str) -> None:
+    """The checks every prototype generator makes before fitting: at least two target
+    rows for ``model`` (the GP fitted on them), an ``rng`` for Lazaric's filter, and
+    ``gp_options`` of the right type."""
+    if T.shape[0] < 2:
+        raise DataError(f"the target set has {T.shape[0]} row; {model} needs at least 2")
+    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
+        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
+    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
+        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
+
+
 def generate_prototypes(source_inputs, source_targets, target_inputs, target_targets,
                         k: int | None, filter: str = "naive",
                         rng: np.random.Generator | None = None,
@@ -179,12 +191,7 @@ def generate_prototypes(source_inputs, source_targets, target_inputs, target_tar
                              f"got {k!r}")
         k = m
     k = check_count(k, m)
-    if T.shape[0] < 2:
-        raise DataError(f"the target set has {T.shape[0]} row; f_target needs at least 2")
-    if filter == "lazaric" and not isinstance(rng, np.random.Generator):
-        raise OptionError("filter='lazaric' needs rng, a numpy.random.Generator")
-    if gp_options is not None and not isinstance(gp_options, GPFitOptions):
-        raise OptionTypeError(f"gp_options must be a GPFitOptions, got {type(gp_options).__name__}")
+    check_fit_settings(T, filter, rng, gp_options, "f_target")
     if f_source is not None and (f_source.input_dim != S.shape[1]
                                  or f_source.output_dim != YS.shape[1]):
         raise DataError(f"f_source maps {f_source.input_dim} -> {f_source.output_dim} columns; "
