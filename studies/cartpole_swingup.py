@@ -66,6 +66,8 @@ def build_options(cfg: dict) -> LearnerOptions:
                              # otherwise: its files record every search setting, and
                              # those made before the relative rule have no such key
                              stall_relative=cfg.get("stall_relative", 0.0),
+                             # no fallback solve unless it says so (the same reason)
+                             fallback_below=cfg.get("fallback_below", 0.0),
                              watchdog=cfg["watchdog"],
                              lbfgs_initialization=cfg["lbfgs_initialization"],
                              ipopt_options=dict(cfg["ipopt"])),

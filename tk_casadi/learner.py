@@ -245,6 +245,8 @@ LATER_OPTIONS = {
     "search.value_with_gradient": True,
     "search.precompute_policy": False,
     "search.stall_relative": 0.0,
+    "search.fallback_below": 0.0,
+    "search.fallback_initialization": "scalar1",
     "constraints": (),
     "constraint_risk_schedule": None,
 }

@@ -58,6 +58,9 @@ from tk_casadi.validation import Fields, check_covariance, check_finite
 __all__ = ["PolicySearch", "SearchOptions", "SearchResult"]
 
 
+#: IPOPT's ``limited_memory_initialization`` choices
+LBFGS_INITIALIZATIONS = ("scalar1", "scalar2", "scalar3", "scalar4", "constant")
+
 #: the rules of ``SearchOptions.infeasible_start``
 INFEASIBLE_STARTS = ("both", "phase_one", "ipopt_first", "fallback", "relax")
 
@@ -131,6 +134,17 @@ class SearchOptions:
         ``"scalar3"``, ``"scalar4"``, ``"constant"``. Default ``"scalar2"``: with
         ``"scalar1"`` the cart-pole searches took 5-7 objective evaluations per iteration
         (the line search backtracking), with ``"scalar2"`` 1.1-1.5 (issue 22).
+    fallback_below : float
+        A second solve from the warm start with ``fallback_initialization``'s L-BFGS
+        scaling when the search's best predicted return is below this fraction of the
+        horizon ``H`` (the saturating reward is at most 1 a step, so ``H`` bounds the
+        return); the better of the two is kept (0: never). Default 0.25: on the cart-pole
+        x2 runs, ``"scalar2"``'s short first steps left some PILCO searches in a basin of
+        predicted returns 2-4 of 40 (a policy that swings the pole part way), which
+        ``"scalar1"``'s longer steps leave (``docs/pilco_engine.md``).
+    fallback_initialization : str
+        The L-BFGS scaling of that second solve (``lbfgs_initialization``'s choices);
+        default ``"scalar1"``.
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -192,6 +206,8 @@ class SearchOptions:
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
     lbfgs_initialization: str = "scalar2"
+    fallback_below: float = 0.25
+    fallback_initialization: str = "scalar1"
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
@@ -206,8 +222,14 @@ class SearchOptions:
         f.real("random_start_margin", "min_improvement", "stall_relative", minimum=0)
         f.choice("hessian", ("limited-memory", "exact"))
         f.choice("infeasible_start", INFEASIBLE_STARTS)
-        f.choice("lbfgs_initialization", ("scalar1", "scalar2", "scalar3", "scalar4",
-                                          "constant"))
+        for name in ("lbfgs_initialization", "fallback_initialization"):
+            f.choice(name, LBFGS_INITIALIZATIONS)
+        f.real("fallback_below", minimum=0)
+        f.require(self.fallback_below == 0
+                  or self.fallback_initialization != self.lbfgs_initialization,
+                  f"= {self.fallback_initialization!r} is the search's own scaling "
+                  f"(lbfgs_initialization): the fallback solve would repeat the first one; "
+                  f"choose another or set fallback_below=0", field="fallback_initialization")
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
                   "precompute_policy")
         f.instance("ipopt_options", dict)
@@ -243,7 +265,8 @@ class SearchResult:
         after the other (the busiest worker's solves plus the restarts); with one worker
         the CPU time of all solves. Unlike ``wall_time`` it hardly depends on other load.
     best_start : int, which solve produced ``theta``: 0 the warm start, 1 .. random_starts
-        the random starts, then the restarts; -1 if ``theta`` is the starting point (no
+        the random starts, then the restarts, then the fallback solve
+        (``SearchOptions.fallback_below``); -1 if ``theta`` is the starting point (no
         solve beat it, or not by ``min_improvement``)
     start_returns : list of float, the predicted return each solve ended with
     feasible : bool, whether ``theta`` meets the search's chance constraints (True without
@@ -622,7 +645,9 @@ class PolicySearch:
         self.solver = ca.nlpsol("policy_search", "ipopt", nlp, opts)
         self.lbx, self.ubx = policy.bounds()
         self._ipopt_opts = opts
+        self._nlp = nlp
         self._phase_one_solver = None
+        self._fallback_solver = None
 
     def _constrained_nlp(self, theta, p, J, rollout):
         """The NLP's objective and constraint rows (``g <= 0``) from the rollout's per-step
@@ -845,6 +870,32 @@ class PolicySearch:
             return rec.least_violating_x, rec.least_violating_f, False, rec.least_violation
         return x, f, False, v
 
+    def _fallback_due(self, best_J: float, best_feasible: bool) -> bool:
+        """Whether the search's result so far is low enough for the fallback solve
+        (``SearchOptions.fallback_below``; an infeasible result counts as low)."""
+        o = self.options
+        if o.fallback_below <= 0:
+            return False
+        return (not best_feasible or not np.isfinite(best_J)
+                or best_J < o.fallback_below * self.spec.horizon)
+
+    def _fallback_solve(self, theta0: np.ndarray, p: np.ndarray) -> _Solve:
+        """The warm start's solve again, with ``fallback_initialization``'s L-BFGS scaling
+        (the NLP, stall rule and constraint handling of the first)."""
+        o = self.options
+        if self._fallback_solver is None:
+            opts = dict(self._ipopt_opts)
+            opts["ipopt.limited_memory_initialization"] = o.fallback_initialization
+            self._fallback_solver = ca.nlpsol("policy_search_fallback", "ipopt", self._nlp,
+                                              opts)
+        first, self.solver = self.solver, self._fallback_solver
+        try:
+            r = self._solve_once(theta0, p)
+        finally:
+            self.solver = first
+        r.status = f"{r.status} (fallback {o.fallback_initialization})"
+        return r
+
     def random_start(self, rng: np.random.Generator, m0: np.ndarray,
                      s0: np.ndarray) -> np.ndarray:
         """Fresh random policy parameters around the initial-state distribution ``N(m0, s0)``
@@ -890,7 +941,9 @@ class PolicySearch:
 
         The warm start and ``options.random_starts`` fresh random starts are solved
         independently (over ``options.workers`` processes); then ``options.restarts``
-        solves from the best point so far, perturbed. The best predicted return is kept;
+        solves from the best point so far, perturbed; then, if the best predicted return
+        is below ``options.fallback_below`` of the horizon, one more solve from the warm
+        start with ``options.fallback_initialization``. The best predicted return is kept;
         with constraints, the best among the feasible points (the start included): a feasible
         point always beats an infeasible one, and of two infeasible ones the less violating
         wins.
@@ -944,6 +997,9 @@ class PolicySearch:
             noise = rng.standard_normal(best_x.size)
             solves.append(self._solve_once(
                 best_x + o.restart_scale * (np.abs(best_x) + 1) * noise, p))
+            keep(len(solves) - 1, solves[-1])
+        if self._fallback_due(best_J, best_feasible):
+            solves.append(self._fallback_solve(theta0, p))
             keep(len(solves) - 1, solves[-1])
         if (o.min_improvement > 0 and best_index >= 0 and np.isfinite(J0) and feasible0
                 and best_J <= J0 + o.min_improvement * abs(J0)):

@@ -307,6 +307,37 @@ def test_relative_stall_stop_ends_where_the_trace_says(problem):
     assert res.expected_return == best[stop]
 
 
+# ----------------------------------------------------------------- fallback solve
+@pytest.mark.parametrize("below", [0.0, 0.25, 1.0])
+def test_fallback_solve_is_the_better_of_two_scalings_when_low(problem, below):
+    """A search whose result is below ``fallback_below`` of the horizon solves again from
+    the warm start with the other L-BFGS scaling and keeps the better result: the same as
+    two separate searches, one per scaling, and no second solve when the result is high
+    enough. (On this problem 20 iterations reach ~2.1 of H = 5; 0.25 of 5 is 1.25.)"""
+    data, policy, spec, theta0 = problem
+    alone = {init: solve_quietly(PolicySearch(data, policy, spec, SearchOptions(
+        max_iter=MAX_ITER, lbfgs_initialization=init, fallback_below=0.0)), theta0)
+        for init in ("scalar2", "scalar1")}
+    first, second = alone["scalar2"], alone["scalar1"]
+    assert first.expected_return != second.expected_return  # two different paths
+    res = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(
+        max_iter=MAX_ITER, fallback_below=below)), theta0)
+    if first.expected_return >= below * HORIZON:  # high enough: one solve
+        assert below < 1.0
+        assert res.statuses == first.statuses and res.iterations == first.iterations
+        assert res.expected_return == first.expected_return
+        return
+    assert below == 1.0
+    assert res.statuses == [first.statuses[0], f"{second.statuses[0]} (fallback scalar1)"]
+    assert res.iterations == first.iterations + second.iterations
+    assert res.evaluations == first.evaluations + second.evaluations
+    np.testing.assert_array_equal(res.trace[1], second.trace[0])
+    best = max(first, second, key=lambda r: r.expected_return)
+    assert res.expected_return == best.expected_return
+    assert res.best_start == (0 if best is first else 1)
+    np.testing.assert_array_equal(res.theta, best.theta)
+
+
 def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search):
     """The NLP objective's value and gradient equal CasADi's AD of the return (and central
     differences); a gradient request at the last value's point costs no evaluation, and
@@ -429,6 +460,11 @@ def test_ipopt_options_override(problem):
     ({"random_start_margin": -0.1}, "random_start_margin"),
     ({"min_improvement": -1.0}, "min_improvement"),
     ({"precompute_policy": 1}, "precompute_policy"),
+    ({"fallback_below": -0.1}, "fallback_below"),
+    ({"fallback_below": float("inf")}, "fallback_below"),
+    ({"fallback_initialization": "scalar9"}, "fallback_initialization"),
+    # the fallback would repeat the first solve
+    ({"fallback_initialization": "scalar2"}, "fallback_initialization"),
 ])
 def test_bad_option_is_rejected_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"SearchOptions.{field}"):
