@@ -246,6 +246,7 @@ LATER_OPTIONS = {
     "search.precompute_policy": False,
     "search.stall_relative": 0.0,
     "search.fallback_below": 0.0,
+    "search.lbfgs_init_val": 1.0,
     "search.fallback_initialization": "scalar1",
     "constraints": (),
     "constraint_risk_schedule": None,

@@ -134,6 +134,15 @@ class SearchOptions:
         ``"scalar3"``, ``"scalar4"``, ``"constant"``. Default ``"scalar2"``: with
         ``"scalar1"`` the cart-pole searches took 5-7 objective evaluations per iteration
         (the line search backtracking), with ``"scalar2"`` 1.1-1.5 (issue 22).
+    lbfgs_init_val : float
+        IPOPT's ``limited_memory_init_val``: the multiple ``sigma`` of the identity that
+        stands for the Hessian in a solve's first iteration, before any update, so that
+        the first trial step is ``-gradient / sigma`` (on IPOPT's scaled problem).
+        IPOPT's default 1 made that step 25 long on the cart-pole, where the accepted
+        steps are 1e-3 to 2e-2: the line search halved it 11 times, 12-17 of a search's
+        evaluations before its first accepted point. A too-short first step costs one
+        iteration (the next scaling comes from the step's gradient change); a too-long
+        one costs a halving per factor of 2. Default 1e3 (``docs/pilco_engine.md``).
     fallback_below : float
         A second solve from the warm start with ``fallback_initialization``'s L-BFGS
         scaling when the search's best predicted return is below this fraction of the
@@ -141,10 +150,13 @@ class SearchOptions:
         return); the better of the two is kept (0: never). Default 0.25: on the cart-pole
         x2 runs, ``"scalar2"``'s short first steps left some PILCO searches in a basin of
         predicted returns 2-4 of 40 (a policy that swings the pole part way), which
-        ``"scalar1"``'s longer steps leave (``docs/pilco_engine.md``).
+        ``"scalar1"``'s longer steps leave (``docs/pilco_engine.md``). Only for the GP
+        rollout's return: a search on a ``return_function`` of the caller's, whose scale
+        is its own, makes no fallback solve.
     fallback_initialization : str
         The L-BFGS scaling of that second solve (``lbfgs_initialization``'s choices);
-        default ``"scalar1"``.
+        default ``"scalar1"``. When it is ``lbfgs_initialization`` itself there is no
+        fallback solve (it would repeat the first).
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -206,6 +218,7 @@ class SearchOptions:
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
     lbfgs_initialization: str = "scalar2"
+    lbfgs_init_val: float = 1e3
     fallback_below: float = 0.25
     fallback_initialization: str = "scalar1"
     watchdog: bool = False
@@ -225,11 +238,7 @@ class SearchOptions:
         for name in ("lbfgs_initialization", "fallback_initialization"):
             f.choice(name, LBFGS_INITIALIZATIONS)
         f.real("fallback_below", minimum=0)
-        f.require(self.fallback_below == 0
-                  or self.fallback_initialization != self.lbfgs_initialization,
-                  f"= {self.fallback_initialization!r} is the search's own scaling "
-                  f"(lbfgs_initialization): the fallback solve would repeat the first one; "
-                  f"choose another or set fallback_below=0", field="fallback_initialization")
+        f.real("lbfgs_init_val", above=0)
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
                   "precompute_policy")
         f.instance("ipopt_options", dict)
@@ -573,6 +582,9 @@ class PolicySearch:
                 raise OptionError(f"constraints must be StateBound objects, got "
                                   f"{type(b).__name__}")
             b.check_state_dim(D)
+        # the GP rollout's return is a sum of H saturating rewards in [0, 1]; a caller's
+        # return function has a scale of its own (fallback_below needs the former)
+        self._saturating_return = return_function is None
         if return_function is not None:
             self.return_function = return_function
         else:
@@ -621,6 +633,7 @@ class PolicySearch:
             "ipopt.limited_memory_max_history": 20,
             "ipopt.max_soc": 0,
             "ipopt.limited_memory_initialization": o.lbfgs_initialization,
+            "ipopt.limited_memory_init_val": float(o.lbfgs_init_val),
             # The only bounds are wide ones on log length-scales, far from the optimum. A
             # large barrier parameter (the adaptive strategy raised it to ~50 against
             # returns of ~6) let the log-barrier outweigh the return, and IPOPT threw a
@@ -874,7 +887,8 @@ class PolicySearch:
         """Whether the search's result so far is low enough for the fallback solve
         (``SearchOptions.fallback_below``; an infeasible result counts as low)."""
         o = self.options
-        if o.fallback_below <= 0:
+        if (o.fallback_below <= 0 or o.fallback_initialization == o.lbfgs_initialization
+                or not self._saturating_return):
             return False
         return (not best_feasible or not np.isfinite(best_J)
                 or best_J < o.fallback_below * self.spec.horizon)

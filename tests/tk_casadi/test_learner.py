@@ -201,9 +201,10 @@ def test_horizon_schedule_sets_each_search_horizon(plant):
 
 
 def test_random_starts_in_the_loop(plant):
-    """With a random start per search the loop runs, and every search made two solves."""
+    """With a random start per search the loop runs, and every search made two solves
+    (no fallback solve: that one is tested in test_search)."""
     opts = LearnerOptions(episodes=1, **dict(SMALL, search=SearchOptions(
-        max_iter=5, random_starts=1, workers=2)))
+        max_iter=5, random_starts=1, workers=2, fallback_below=0.0)))
     log = Learner(plant, opts).run(np.random.default_rng(4))
     rec = log.records[-1]
     assert len(rec.search_trace) == 2 and np.isfinite(rec.predicted_return)

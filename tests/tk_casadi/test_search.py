@@ -12,7 +12,9 @@ moved by an ulp; :mod:`tests.reference.rounding`, as in ``test_rollout``); the s
 sweep's value and gradient against CasADi's AD within that multiple of the AD Function's
 own floor (its inputs moved by an ulp). IPOPT's runs are deterministic on one machine and
 build, so the improvement margins below are properties of this fixed problem, with a wide
-margin (20 iterations reach ~2.1; the test asks for 1.0).
+margin (20 iterations reach ~2.1; the test asks for 1.0). Those margins were measured
+with IPOPT's first-step scaling of 1 and no fallback solve (:data:`FIXED`); the
+library's defaults for both are tested on their own below.
 """
 
 from __future__ import annotations
@@ -44,6 +46,14 @@ from tk_casadi.search import PolicySearch, SearchOptions, SearchResult
 
 HORIZON = 5
 MAX_ITER = 20
+#: the settings under which this problem's margins were measured (with the default
+#: lbfgs_init_val of 1e3, 20 iterations reach 1.07, which is below the fallback's 1.25)
+FIXED = {"lbfgs_init_val": 1.0, "fallback_below": 0.0}
+
+
+def options(**kwargs) -> SearchOptions:
+    """SearchOptions with :data:`FIXED` unless a test sets those fields itself."""
+    return SearchOptions(**{**FIXED, **kwargs})
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +65,7 @@ def problem():
 @pytest.fixture(scope="module")
 def search(problem):
     data, policy, spec, _ = problem
-    return PolicySearch(data, policy, spec, SearchOptions(max_iter=MAX_ITER))
+    return PolicySearch(data, policy, spec, options(max_iter=MAX_ITER, **FIXED))
 
 
 def solve_quietly(search: PolicySearch, theta0, m0=M0, s0=S0, rng=None) -> SearchResult:
@@ -129,8 +139,8 @@ def test_other_initial_distribution_same_nlp(search, problem):
 
 
 # ------------------------------------------------------------------ tiny budgets
-@pytest.mark.parametrize("options", [SearchOptions(max_iter=1),
-                                     SearchOptions(max_wall_time=1e-4)],
+@pytest.mark.parametrize("options", [options(max_iter=1),
+                                     options(max_wall_time=1e-4)],
                          ids=["max_iter=1", "max_wall_time=1e-4"])
 def test_tiny_budget_warns_and_keeps_the_best_iterate(problem, options):
     data, policy, spec, theta0 = problem
@@ -150,7 +160,7 @@ def test_tiny_budget_warns_and_keeps_the_best_iterate(problem, options):
 # ---------------------------------------------------------------------- restarts
 def test_restarts_need_an_rng(problem):
     data, policy, spec, theta0 = problem
-    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=3, restarts=1))
+    search = PolicySearch(data, policy, spec, options(max_iter=3, restarts=1))
     with pytest.raises(ValueError, match="rng"):
         search.solve(theta0, M0, S0)
 
@@ -159,8 +169,8 @@ def test_restarts_keep_the_best_solve(problem):
     """The first solve is deterministic, so with restarts the result can only be better
     than the same first solve alone."""
     data, policy, spec, theta0 = problem
-    single = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(max_iter=5)), theta0)
-    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=5, restarts=2))
+    single = solve_quietly(PolicySearch(data, policy, spec, options(max_iter=5)), theta0)
+    search = PolicySearch(data, policy, spec, options(max_iter=5, restarts=2))
     res = solve_quietly(search, theta0, rng=np.random.default_rng(0))
     assert len(res.statuses) == 3
     assert res.expected_return >= single.expected_return
@@ -170,7 +180,7 @@ def test_restarts_keep_the_best_solve(problem):
 # ------------------------------------------------------ random starts and workers
 def test_random_starts_need_an_rng(problem):
     data, policy, spec, theta0 = problem
-    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=3, random_starts=1))
+    search = PolicySearch(data, policy, spec, options(max_iter=3, random_starts=1))
     with pytest.raises(ValueError, match="rng"):
         search.solve(theta0, M0, S0)
 
@@ -182,7 +192,7 @@ def multistart(problem):
     out = {}
     for workers in (1, 2):
         search = PolicySearch(data, policy, spec,
-                              SearchOptions(max_iter=6, random_starts=3, workers=workers))
+                              options(max_iter=6, random_starts=3, workers=workers))
         out[workers] = solve_quietly(search, theta0, rng=np.random.default_rng(7))
     return out
 
@@ -202,7 +212,7 @@ def test_multistart_keeps_the_best_of_the_single_solves(problem, multistart):
     """Each start solved alone (the random ones re-drawn from the same seed): the
     multi-start result is the best of them, and its return is the NumPy rollout's."""
     data, policy, spec, theta0 = problem
-    single = PolicySearch(data, policy, spec, SearchOptions(max_iter=6))
+    single = PolicySearch(data, policy, spec, options(max_iter=6))
     rng = np.random.default_rng(7)
     starts = [theta0] + [single.random_start(rng, M0, S0) for _ in range(3)]
     returns = [solve_quietly(single, x0).expected_return for x0 in starts]
@@ -220,7 +230,7 @@ def test_random_start_margin_keeps_the_warm_start_result(problem, multistart):
     assert free.best_start > 0  # on this problem a random start beats the warm start
     assert free.expected_return == max(free.start_returns)
     assert free.start_returns[free.best_start] == free.expected_return
-    opts = SearchOptions(max_iter=6, random_starts=3, random_start_margin=1e6)
+    opts = options(max_iter=6, random_starts=3, random_start_margin=1e6)
     held = solve_quietly(PolicySearch(data, policy, spec, opts), theta0,
                          rng=np.random.default_rng(7))
     assert held.start_returns == free.start_returns  # same solves, other choice
@@ -232,7 +242,7 @@ def test_min_improvement_keeps_the_start_unless_the_gain_is_large(problem, first
     iterations) a 50 % gain is out of reach, so the start is kept; from PILCO's
     initialisation the gain is ~5x, so the solve's point is taken."""
     data, policy, spec, theta0 = problem
-    search = PolicySearch(data, policy, spec, SearchOptions(max_iter=MAX_ITER,
+    search = PolicySearch(data, policy, spec, options(max_iter=MAX_ITER,
                                                             min_improvement=0.5))
     kept = solve_quietly(search, first_result.theta)
     assert kept.best_start == -1 and kept.success
@@ -257,7 +267,7 @@ PARENT_PID = os.getpid()
 def test_a_failing_worker_raises_with_its_traceback(problem):
     data, policy, spec, theta0 = problem
     search = _FailingInChild(data, policy, spec,
-                             SearchOptions(max_iter=2, random_starts=1, workers=2))
+                             options(max_iter=2, random_starts=1, workers=2))
     with pytest.raises(RuntimeError, match="boom in the worker"):
         solve_quietly(search, theta0, rng=np.random.default_rng(0))
 
@@ -267,12 +277,12 @@ def test_stall_stop_ends_where_the_trace_says(problem):
     """The stalled solve follows the full solve's path and stops at the first iterate at
     which the best return gained less than the tolerance over the last k iterations."""
     data, policy, spec, theta0 = problem
-    full = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(max_iter=20)), theta0)
+    full = solve_quietly(PolicySearch(data, policy, spec, options(max_iter=20)), theta0)
     best = np.maximum.accumulate(full.trace[0])
     k, tol = 3, 0.05
     stop = next(i for i in range(k, len(best)) if best[i] - best[i - k] < tol)
     assert stop < 20  # the criterion fires inside the budget on this problem
-    opts = SearchOptions(max_iter=20, stall_iterations=k, stall_tolerance=tol,
+    opts = options(max_iter=20, stall_iterations=k, stall_tolerance=tol,
                          stall_relative=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SearchWarning)  # a stall is a normal end
@@ -287,7 +297,7 @@ def test_relative_stall_stop_ends_where_the_trace_says(problem):
     best return so far (when larger than the absolute tolerance): the solve stops at the
     first iterate where the trace's gain falls below it, and not before."""
     data, policy, spec, theta0 = problem
-    full = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(max_iter=20)), theta0)
+    full = solve_quietly(PolicySearch(data, policy, spec, options(max_iter=20)), theta0)
     best = np.maximum.accumulate(full.trace[0])
     k, tol = 3, 1e-12
     gains = np.array([best[i] - best[i - k] for i in range(k, len(best))])
@@ -297,7 +307,7 @@ def test_relative_stall_stop_ends_where_the_trace_says(problem):
     stop = next(i for i in range(k, len(best))
                 if best[i] - best[i - k] < max(tol, rel * abs(best[i])))
     assert k <= stop < 20
-    opts = SearchOptions(max_iter=20, stall_iterations=k, stall_tolerance=tol,
+    opts = options(max_iter=20, stall_iterations=k, stall_tolerance=tol,
                          stall_relative=rel)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SearchWarning)
@@ -315,12 +325,12 @@ def test_fallback_solve_is_the_better_of_two_scalings_when_low(problem, below):
     two separate searches, one per scaling, and no second solve when the result is high
     enough. (On this problem 20 iterations reach ~2.1 of H = 5; 0.25 of 5 is 1.25.)"""
     data, policy, spec, theta0 = problem
-    alone = {init: solve_quietly(PolicySearch(data, policy, spec, SearchOptions(
+    alone = {init: solve_quietly(PolicySearch(data, policy, spec, options(
         max_iter=MAX_ITER, lbfgs_initialization=init, fallback_below=0.0)), theta0)
         for init in ("scalar2", "scalar1")}
     first, second = alone["scalar2"], alone["scalar1"]
     assert first.expected_return != second.expected_return  # two different paths
-    res = solve_quietly(PolicySearch(data, policy, spec, SearchOptions(
+    res = solve_quietly(PolicySearch(data, policy, spec, options(
         max_iter=MAX_ITER, fallback_below=below)), theta0)
     if first.expected_return >= below * HORIZON:  # high enough: one solve
         assert below < 1.0
@@ -336,6 +346,31 @@ def test_fallback_solve_is_the_better_of_two_scalings_when_low(problem, below):
     assert res.expected_return == best.expected_return
     assert res.best_start == (0 if best is first else 1)
     np.testing.assert_array_equal(res.theta, best.theta)
+
+
+def test_lbfgs_init_val_sets_the_first_step(problem):
+    """``lbfgs_init_val`` is IPOPT's ``limited_memory_init_val``: the same path as that
+    option given directly, and another path than IPOPT's default 1 (the first trial step
+    is ``-gradient / lbfgs_init_val``, so the line search starts elsewhere)."""
+    data, policy, spec, theta0 = problem
+
+    def run(**kw):
+        return solve_quietly(PolicySearch(data, policy, spec, options(
+            max_iter=MAX_ITER, fallback_below=0.0, **kw)), theta0)
+
+    named = run(lbfgs_init_val=50.0)
+    direct = run(lbfgs_init_val=1.0, ipopt_options={"limited_memory_init_val": 50.0})
+    np.testing.assert_array_equal(named.trace[0], direct.trace[0])
+    assert named.evaluations == direct.evaluations
+    assert not np.array_equal(named.trace[0], run(lbfgs_init_val=1.0).trace[0])
+
+
+def test_no_fallback_solve_with_the_searchs_own_scaling(problem):
+    """A fallback with the scaling the search already used would repeat its solve: none."""
+    data, policy, spec, theta0 = problem
+    res = solve_quietly(PolicySearch(data, policy, spec, options(
+        max_iter=MAX_ITER, lbfgs_initialization="scalar1", fallback_below=1.0)), theta0)
+    assert len(res.statuses) == 1 and "fallback" not in res.statuses[0]
 
 
 def test_shared_sweep_gives_casadis_derivatives_and_caches_them(problem, search):
@@ -413,7 +448,7 @@ def test_shared_sweep_solves_as_casadis_own_gradient(problem, search, first_resu
     (the end point's theta is not compared: its floor allows anything)."""
     data, policy, spec, theta0 = problem
     plain = PolicySearch(data, policy, spec,
-                         SearchOptions(max_iter=MAX_ITER, value_with_gradient=False))
+                         options(max_iter=MAX_ITER, value_with_gradient=False))
     assert plain._sweep is None
     res = solve_quietly(plain, theta0)
     assert res.iterations == first_result.iterations
@@ -430,7 +465,7 @@ def test_shared_sweep_solves_as_casadis_own_gradient(problem, search, first_resu
 
 def test_ipopt_options_override(problem):
     data, policy, spec, theta0 = problem
-    opts = SearchOptions(max_iter=20, ipopt_options={"max_iter": 2})
+    opts = options(max_iter=20, ipopt_options={"max_iter": 2})
     res = solve_quietly(PolicySearch(data, policy, spec, opts), theta0)
     assert res.iterations == 2 and res.status == "Maximum_Iterations_Exceeded"
 
@@ -460,11 +495,11 @@ def test_ipopt_options_override(problem):
     ({"random_start_margin": -0.1}, "random_start_margin"),
     ({"min_improvement": -1.0}, "min_improvement"),
     ({"precompute_policy": 1}, "precompute_policy"),
+    ({"lbfgs_init_val": 0.0}, "lbfgs_init_val"),
+    ({"lbfgs_init_val": float("nan")}, "lbfgs_init_val"),
     ({"fallback_below": -0.1}, "fallback_below"),
     ({"fallback_below": float("inf")}, "fallback_below"),
     ({"fallback_initialization": "scalar9"}, "fallback_initialization"),
-    # the fallback would repeat the first solve
-    ({"fallback_initialization": "scalar2"}, "fallback_initialization"),
 ])
 def test_bad_option_is_rejected_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"SearchOptions.{field}"):
@@ -472,7 +507,7 @@ def test_bad_option_is_rejected_naming_the_field(kwargs, field):
 
 
 def test_exact_hessian_without_the_kernel_is_accepted():
-    assert SearchOptions(hessian="exact", use_kernel=False).hessian == "exact"
+    assert options(hessian="exact", use_kernel=False).hessian == "exact"
 
 
 @pytest.mark.parametrize("what", ["theta0", "m0", "s0"])
