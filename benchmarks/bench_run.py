@@ -36,10 +36,14 @@ gradient evaluations, evaluations per iteration; the CPU cost of one return + gr
 gradient's). Then the run's rewards, so that a change in the learning shows at once.
 
 ``--settings before`` runs the search and GP settings the library had before issue 22
-(``scalar1`` L-BFGS scaling, no stall stop, FITC with 300 inducing inputs from 301 rows),
-for before/after comparisons on the same seeds; ``--settings scalar1`` and ``--settings
-no-stall`` revert one of those levers alone, ``--settings absolute-stall`` the relative
-stall rule (``SearchOptions.stall_relative``, the defaults of before it).
+(``scalar1`` L-BFGS scaling, no stall stop, IPOPT's first-step scaling of 1, no fallback
+solve, FITC with 300 inducing inputs from 301 rows), for before/after comparisons on the
+same seeds; ``--settings scalar1`` and ``--settings no-stall`` revert one of those levers
+alone, ``--settings absolute-stall`` the relative stall rule
+(``SearchOptions.stall_relative``), ``init-val-1`` the first-step scaling
+(``SearchOptions.lbfgs_init_val``), ``no-fallback`` the fallback solve
+(``SearchOptions.fallback_below``), and ``previous`` both of the last two (the defaults
+before them).
 
     python -m benchmarks.bench_run                          # 3 cart-pole x2 runs, seed 0
     python -m benchmarks.bench_run --algorithms pilco --seeds 0 1 2
@@ -71,6 +75,7 @@ import tk_casadi.learner as learner_module  # noqa: E402
 import tk_casadi.transfer.prototypes as prototypes_module  # noqa: E402
 import tk_casadi.transfer.runner as runner_module  # noqa: E402
 from tk_casadi.learner import EpisodeRecord, Learner, LearnerOptions, LearningLog  # noqa: E402
+import tk_casadi.search as search_module  # noqa: E402
 from tk_casadi.search import PolicySearch  # noqa: E402
 from tk_casadi.study.catalog import get_study  # noqa: E402
 from tk_casadi.transfer.artifact import (  # noqa: E402
@@ -84,7 +89,8 @@ from tk_casadi.transfer.runner import run_transfer, source_options, target_optio
 PARTS = ("search", "build", "fit", "proto", "rest")
 
 #: the settings before issue 22, as changes of a run's LearnerOptions
-BEFORE = {"search": {"lbfgs_initialization": "scalar1", "stall_iterations": 0},
+BEFORE = {"search": {"lbfgs_initialization": "scalar1", "stall_iterations": 0,
+                     "stall_relative": 0.0, "lbfgs_init_val": 1.0, "fallback_below": 0.0},
           "learner": {"max_full_points": 300, "n_inducing": 300}}
 #: ``--settings``: the library's defaults, those before issue 22, or the defaults with one
 #: of its levers reverted (to tell which lever changed a run)
@@ -92,7 +98,12 @@ SETTINGS = {"default": {"search": {}, "learner": {}},
             "before": BEFORE,
             "scalar1": {"search": {"lbfgs_initialization": "scalar1"}, "learner": {}},
             "no-stall": {"search": {"stall_iterations": 0}, "learner": {}},
-            "absolute-stall": {"search": {"stall_relative": 0.0}, "learner": {}}}
+            "absolute-stall": {"search": {"stall_relative": 0.0}, "learner": {}},
+            "init-val-1": {"search": {"lbfgs_init_val": 1.0}, "learner": {}},
+            "no-fallback": {"search": {"fallback_below": 0.0}, "learner": {}},
+            # the defaults before the first-step scaling and the fallback solve
+            "previous": {"search": {"lbfgs_init_val": 1.0, "fallback_below": 0.0},
+                         "learner": {}}}
 
 
 def _cpu() -> float:
@@ -171,6 +182,22 @@ def _milestones(res) -> list[float]:
     return [float(best[min(i, best.size) - 1]) for i in MILESTONES]
 
 
+#: (the shared sweep of the solve in progress, its evaluation count at each IPOPT iterate)
+ITERATES: list = []
+
+
+class CountingIterate(search_module._BestIterate):
+    """The search's iteration callback, also noting how many objective evaluations the
+    solve in progress had made at each iterate (the first iteration's line search shows
+    in the difference between the first two)."""
+
+    def eval(self, arg):
+        if ITERATES:
+            sweep, marks = ITERATES
+            marks.append(sweep.n_value + sweep.n_value_grad)
+        return super().eval(arg)
+
+
 class TimedSearch(PolicySearch):
     """PolicySearch that times its build and its solves on the run's :class:`Clock`, and
     measures the cost of one return (+ gradient) at the solution afterwards."""
@@ -185,14 +212,20 @@ class TimedSearch(PolicySearch):
         clock = CLOCK[0]
         sweep = self._sweep
         n0 = (sweep.n_value, sweep.n_value_grad) if sweep is not None else (0, 0)
+        marks: list[int] = []
+        ITERATES[:] = [sweep, marks] if sweep is not None else []
         with clock.part("search"):
             res = super().solve(theta0, m0, s0, rng)
+        ITERATES[:] = []
         w, c = _now()
         counts = {"iterations": res.iterations, "evaluations": res.evaluations,
                   "gradients": res.gradient_evaluations, "status": res.status,
                   "search_cpu": res.cpu_time, "initial_return": res.initial_return,
                   # the best predicted return after 25, 50, 75 iterations of the chosen solve
-                  "best_at": _milestones(res)}
+                  "best_at": _milestones(res),
+                  # evaluations between the first solve's start point and its first
+                  # accepted step (the first iteration's line search)
+                  "first_iteration": int(marks[1] - marks[0]) if len(marks) > 1 else None}
         p = self._p(m0, s0)
         th = np.asarray(res.theta, float)
         if sweep is not None:
@@ -259,15 +292,18 @@ def instrumented():
         with CLOCK[0].part("proto_fits"):
             return real_fit(*args, **kwargs)
 
+    real_iterate = search_module._BestIterate
     runner_module.Learner = TimedLearner
     learner_module.PolicySearch = TimedSearch
     prototypes_module.fit_gp = timed_fit
+    search_module._BestIterate = CountingIterate
     try:
         yield
     finally:
         runner_module.Learner = Learner
         learner_module.PolicySearch = PolicySearch
         prototypes_module.fit_gp = real_fit
+        search_module._BestIterate = real_iterate
 
 
 def apply_settings(opts: LearnerOptions, settings: str) -> LearnerOptions:
@@ -357,6 +393,11 @@ def report(run: dict, out=sys.stdout) -> None:
     if it:
         print(f"IPOPT: {it} iterations, {ev} objective evaluations, {ev / it:.2f} per "
               f"iteration; search CPU / own evaluations {search_cpu / own:.2f}", file=out)
+        first = [e["first_iteration"] for e in run["episodes"]
+                 if e.get("first_iteration") is not None]
+        if first:
+            print(f"first iteration's line search: {', '.join(map(str, first))} "
+                  f"evaluations (mean {np.mean(first):.1f} per search)", file=out)
     print(f"rewards: {', '.join(f'{r:.2f}' for r in run['rewards'])}  (sum "
           f"{sum(run['rewards']):.2f})", file=out, flush=True)
     run["summary"] = {"search": tot["search"].tolist(), "build": tot["build"].tolist(),
@@ -475,7 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the library's settings, those before issue 22, or the defaults "
                          "with the L-BFGS scaling (scalar1) or the stall stop (no-stall) "
                          "of before, or with the stall stop's absolute tolerance alone "
-                         "(absolute-stall: the defaults before the relative rule)")
+                         "(absolute-stall), IPOPT's first-step scaling of 1 (init-val-1), "
+                         "no fallback solve (no-fallback), or both of the last two "
+                         "(previous: the defaults before them)")
     ap.add_argument("--helicopter", action="store_true",
                     help="also one quadcopter -> helicopter tk_simple run")
     ap.add_argument("--helicopter-only", action="store_true", help="only that run")

@@ -102,8 +102,9 @@ def test_bench_run_quick(tmp_path):
 
 
 def test_bench_run_settings_revert_exactly_their_levers():
-    """--settings: 'before' reverts every lever of issue 22, 'scalar1' and 'no-stall' one
-    each, 'default' none; nothing else of the options changes."""
+    """--settings: 'before' reverts every lever of issue 22, 'scalar1', 'no-stall',
+    'absolute-stall', 'init-val-1' and 'no-fallback' one each, 'previous' the last two,
+    'default' none; nothing else of the options changes."""
     import dataclasses
     import importlib
 
@@ -119,8 +120,16 @@ def test_bench_run_settings_revert_exactly_their_levers():
         base.search, stall_iterations=0)
     assert bench.apply_settings(base, "absolute-stall").search == dataclasses.replace(
         base.search, stall_relative=0.0) != base.search
+    assert bench.apply_settings(base, "init-val-1").search == dataclasses.replace(
+        base.search, lbfgs_init_val=1.0) != base.search
+    assert bench.apply_settings(base, "no-fallback").search == dataclasses.replace(
+        base.search, fallback_below=0.0) != base.search
+    assert bench.apply_settings(base, "previous").search == dataclasses.replace(
+        base.search, fallback_below=0.0, lbfgs_init_val=1.0)
     before = bench.apply_settings(base, "before")
-    assert (before.search.lbfgs_initialization, before.search.stall_iterations,
-            before.max_full_points, before.n_inducing) == ("scalar1", 0, 300, 300)
+    s = before.search
+    assert (s.lbfgs_initialization, s.stall_iterations, s.stall_relative, s.lbfgs_init_val,
+            s.fallback_below, before.max_full_points, before.n_inducing) == (
+        "scalar1", 0, 0.0, 1.0, 0.0, 300, 300)
     assert dataclasses.replace(before, search=base.search, max_full_points=base.max_full_points,
                                n_inducing=base.n_inducing) == base
