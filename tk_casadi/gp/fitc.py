@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+from scipy.linalg.blas import dtrsm
 
 from tk_casadi.errors import DataError, JitterWarning, NotPositiveDefiniteError
 from tk_casadi.gp.kernel import scaled, sq_dist
@@ -130,7 +131,15 @@ def _chol(A: np.ndarray) -> np.ndarray | None:
 
 
 def _tri(L: np.ndarray, B: np.ndarray, trans: bool = False) -> np.ndarray:
-    """``L^-1 B`` (or ``L^-T B``) for lower-triangular ``L``."""
+    """``L^-1 B`` (or ``L^-T B``) for lower-triangular ``L``.
+
+    A matrix ``B`` goes to BLAS ``dtrsm`` as the right-side solve ``X^T L^T = B^T`` (or
+    ``X^T L = B^T``): ``B^T`` of a C-ordered ``B`` is Fortran-ordered, so the (M, n)
+    right-hand sides of the FITC fit are not copied (``solve_triangular`` copies them;
+    measured 0.54 against 0.85 ms at M = 100, n = 1500)."""
+    if B.ndim == 2:
+        return dtrsm(1.0, np.asfortranarray(L), np.asarray(B).T, side=1, lower=1,
+                     trans_a=0 if trans else 1).T
     return scipy.linalg.solve_triangular(L, B, lower=True, trans=1 if trans else 0,
                                          check_finite=False)
 
@@ -244,12 +253,16 @@ def fitc_gradient(parts) -> tuple[np.ndarray, np.ndarray]:
     a = (p.y / sl - Vt.T @ _tri(La, p.c, trans=True)) / sl  # C^-1 y         (n,)
     w = a * a - (1.0 - (Tm * Tm).sum(0)) / lam           # diag(a a^T - C^-1)
     P = _tri(L, Vt * sl, trans=True)                     # K_mm^-1 K_mn      (M, n)
-    PCi = _tri(L @ La, Tm, trans=True) / sl              # P C^-1            (M, n)
+    PCi = _tri(L @ La, Tm, trans=True)                   # P C^-1 Lambda^1/2 (M, n)
+    PCi /= sl
     Pa = P @ a
     Pw = P * w
-    G_mn = np.outer(Pa, a) - PCi - Pw
     G_mm = np.outer(Pa, Pa) - _inv_diff(L, La) - Pw @ P.T
-    Hn = G_mn * p.Kmn
+    # Hn = G_mn * K_mn with G_mn = Pa a^T - P C^-1 - P diag(w), built in place
+    Hn = np.outer(Pa, a)
+    Hn -= PCi
+    Hn -= Pw
+    Hn *= p.Kmn
     Hm = G_mm * p.Kmm0
     rn, cn, rm = Hn.sum(1), Hn.sum(0), Hm.sum(1)
     Xs, Zs = p.Xs, p.Zs
