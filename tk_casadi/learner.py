@@ -248,6 +248,7 @@ LATER_OPTIONS = {
     "search.fallback_below": 0.0,
     "search.lbfgs_init_val": 1.0,
     "search.fallback_initialization": "scalar1",
+    "search.fallback_init_val": 1.0,
     "constraints": (),
     "constraint_risk_schedule": None,
 }

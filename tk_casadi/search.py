@@ -155,8 +155,16 @@ class SearchOptions:
         is its own, makes no fallback solve.
     fallback_initialization : str
         The L-BFGS scaling of that second solve (``lbfgs_initialization``'s choices);
-        default ``"scalar1"``. When it is ``lbfgs_initialization`` itself there is no
-        fallback solve (it would repeat the first).
+        default ``"scalar1"``. When it is ``lbfgs_initialization`` itself (and
+        ``fallback_init_val`` is ``lbfgs_init_val``) there is no fallback solve: it would
+        repeat the first.
+    fallback_init_val : float
+        ``lbfgs_init_val`` of that second solve; default 1 (IPOPT's): a first step as long
+        as the gradient. Where the predicted return is flat (a policy whose predicted
+        states are all far from the target, return ~0) the gradient is tiny and the short
+        first step of ``lbfgs_init_val = 1e3`` leaves the solve there: on the cart-pole
+        x2 check a PILCO run stayed at a predicted return of 0.0 through all eight
+        searches with 1e3 in both solves.
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -221,6 +229,7 @@ class SearchOptions:
     lbfgs_init_val: float = 1e3
     fallback_below: float = 0.25
     fallback_initialization: str = "scalar1"
+    fallback_init_val: float = 1.0
     watchdog: bool = False
     ipopt_options: dict = field(default_factory=dict, hash=False)
     value_with_gradient: bool = True
@@ -238,7 +247,7 @@ class SearchOptions:
         for name in ("lbfgs_initialization", "fallback_initialization"):
             f.choice(name, LBFGS_INITIALIZATIONS)
         f.real("fallback_below", minimum=0)
-        f.real("lbfgs_init_val", above=0)
+        f.real("lbfgs_init_val", "fallback_init_val", above=0)
         f.boolean("verbose", "use_kernel", "watchdog", "value_with_gradient",
                   "precompute_policy")
         f.instance("ipopt_options", dict)
@@ -887,19 +896,22 @@ class PolicySearch:
         """Whether the search's result so far is low enough for the fallback solve
         (``SearchOptions.fallback_below``; an infeasible result counts as low)."""
         o = self.options
-        if (o.fallback_below <= 0 or o.fallback_initialization == o.lbfgs_initialization
-                or not self._saturating_return):
+        same = (o.fallback_initialization == o.lbfgs_initialization
+                and o.fallback_init_val == o.lbfgs_init_val)
+        if o.fallback_below <= 0 or same or not self._saturating_return:
             return False
         return (not best_feasible or not np.isfinite(best_J)
                 or best_J < o.fallback_below * self.spec.horizon)
 
     def _fallback_solve(self, theta0: np.ndarray, p: np.ndarray) -> _Solve:
-        """The warm start's solve again, with ``fallback_initialization``'s L-BFGS scaling
-        (the NLP, stall rule and constraint handling of the first)."""
+        """The warm start's solve again, with ``fallback_initialization``'s L-BFGS
+        scaling and ``fallback_init_val``'s first step (the NLP, stall rule and
+        constraint handling of the first)."""
         o = self.options
         if self._fallback_solver is None:
             opts = dict(self._ipopt_opts)
             opts["ipopt.limited_memory_initialization"] = o.fallback_initialization
+            opts["ipopt.limited_memory_init_val"] = float(o.fallback_init_val)
             self._fallback_solver = ca.nlpsol("policy_search_fallback", "ipopt", self._nlp,
                                               opts)
         first, self.solver = self.solver, self._fallback_solver
@@ -957,7 +969,8 @@ class PolicySearch:
         independently (over ``options.workers`` processes); then ``options.restarts``
         solves from the best point so far, perturbed; then, if the best predicted return
         is below ``options.fallback_below`` of the horizon, one more solve from the warm
-        start with ``options.fallback_initialization``. The best predicted return is kept;
+        start with ``options.fallback_initialization`` and ``fallback_init_val``. The best
+        predicted return is kept;
         with constraints, the best among the feasible points (the start included): a feasible
         point always beats an infeasible one, and of two infeasible ones the less violating
         wins.

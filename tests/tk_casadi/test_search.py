@@ -365,6 +365,20 @@ def test_lbfgs_init_val_sets_the_first_step(problem):
     assert not np.array_equal(named.trace[0], run(lbfgs_init_val=1.0).trace[0])
 
 
+def test_fallback_solve_takes_its_own_first_step(problem):
+    """The fallback solve runs with ``fallback_init_val`` as its first-step scaling, not
+    the first solve's ``lbfgs_init_val``: its trace is that of a search made with the
+    fallback's settings alone."""
+    data, policy, spec, theta0 = problem
+    alone = solve_quietly(PolicySearch(data, policy, spec, options(
+        max_iter=MAX_ITER, lbfgs_initialization="scalar1", lbfgs_init_val=1.0)), theta0)
+    res = solve_quietly(PolicySearch(data, policy, spec, options(
+        max_iter=MAX_ITER, lbfgs_init_val=1e3, fallback_below=1.0,
+        fallback_init_val=1.0)), theta0)
+    assert len(res.statuses) == 2
+    np.testing.assert_array_equal(res.trace[1], alone.trace[0])
+
+
 def test_no_fallback_solve_with_the_searchs_own_scaling(problem):
     """A fallback with the scaling the search already used would repeat its solve: none."""
     data, policy, spec, theta0 = problem
@@ -500,6 +514,7 @@ def test_ipopt_options_override(problem):
     ({"fallback_below": -0.1}, "fallback_below"),
     ({"fallback_below": float("inf")}, "fallback_below"),
     ({"fallback_initialization": "scalar9"}, "fallback_initialization"),
+    ({"fallback_init_val": -1.0}, "fallback_init_val"),
 ])
 def test_bad_option_is_rejected_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"SearchOptions.{field}"):
