@@ -40,10 +40,10 @@ gradient's). Then the run's rewards, so that a change in the learning shows at o
 solve, FITC with 300 inducing inputs from 301 rows), for before/after comparisons on the
 same seeds; ``--settings scalar1`` and ``--settings no-stall`` revert one of those levers
 alone, ``--settings absolute-stall`` the relative stall rule
-(``SearchOptions.stall_relative``), ``init-val-1`` the first-step scaling
-(``SearchOptions.lbfgs_init_val``), ``no-fallback`` the fallback solve
-(``SearchOptions.fallback_below``), and ``previous`` both of the last two (the defaults
-before them).
+(``SearchOptions.stall_relative``), ``no-fallback`` the fallback solve
+(``SearchOptions.fallback_below``: the defaults before it); ``init-val-1e3`` runs the
+defaults with a first L-BFGS step a thousand times shorter
+(``SearchOptions.lbfgs_init_val``, measured and not kept).
 
     python -m benchmarks.bench_run                          # 3 cart-pole x2 runs, seed 0
     python -m benchmarks.bench_run --algorithms pilco --seeds 0 1 2
@@ -99,11 +99,9 @@ SETTINGS = {"default": {"search": {}, "learner": {}},
             "scalar1": {"search": {"lbfgs_initialization": "scalar1"}, "learner": {}},
             "no-stall": {"search": {"stall_iterations": 0}, "learner": {}},
             "absolute-stall": {"search": {"stall_relative": 0.0}, "learner": {}},
-            "init-val-1": {"search": {"lbfgs_init_val": 1.0}, "learner": {}},
             "no-fallback": {"search": {"fallback_below": 0.0}, "learner": {}},
-            # the defaults before the first-step scaling and the fallback solve
-            "previous": {"search": {"lbfgs_init_val": 1.0, "fallback_below": 0.0},
-                         "learner": {}}}
+            # a short first step (measured, not the default: docs/pilco_engine.md)
+            "init-val-1e3": {"search": {"lbfgs_init_val": 1e3}, "learner": {}}}
 
 
 def _cpu() -> float:
@@ -516,9 +514,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the library's settings, those before issue 22, or the defaults "
                          "with the L-BFGS scaling (scalar1) or the stall stop (no-stall) "
                          "of before, or with the stall stop's absolute tolerance alone "
-                         "(absolute-stall), IPOPT's first-step scaling of 1 (init-val-1), "
-                         "no fallback solve (no-fallback), or both of the last two "
-                         "(previous: the defaults before them)")
+                         "(absolute-stall), or without the fallback solve (no-fallback: "
+                         "the defaults before it), or with a 1000x shorter first L-BFGS "
+                         "step (init-val-1e3)")
     ap.add_argument("--helicopter", action="store_true",
                     help="also one quadcopter -> helicopter tk_simple run")
     ap.add_argument("--helicopter-only", action="store_true", help="only that run")

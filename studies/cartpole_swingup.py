@@ -68,7 +68,6 @@ def build_options(cfg: dict) -> LearnerOptions:
                              stall_relative=cfg.get("stall_relative", 0.0),
                              # no fallback solve unless it says so (the same reason)
                              fallback_below=cfg.get("fallback_below", 0.0),
-                             lbfgs_init_val=cfg.get("lbfgs_init_val", 1.0),
                              watchdog=cfg["watchdog"],
                              lbfgs_initialization=cfg["lbfgs_initialization"],
                              ipopt_options=dict(cfg["ipopt"])),

@@ -103,8 +103,8 @@ def test_bench_run_quick(tmp_path):
 
 def test_bench_run_settings_revert_exactly_their_levers():
     """--settings: 'before' reverts every lever of issue 22, 'scalar1', 'no-stall',
-    'absolute-stall', 'init-val-1' and 'no-fallback' one each, 'previous' the last two,
-    'default' none; nothing else of the options changes."""
+    'absolute-stall' and 'no-fallback' one each, 'init-val-1e3' sets the first-step
+    scaling, 'default' changes nothing; nothing else of the options changes."""
     import dataclasses
     import importlib
 
@@ -120,12 +120,10 @@ def test_bench_run_settings_revert_exactly_their_levers():
         base.search, stall_iterations=0)
     assert bench.apply_settings(base, "absolute-stall").search == dataclasses.replace(
         base.search, stall_relative=0.0) != base.search
-    assert bench.apply_settings(base, "init-val-1").search == dataclasses.replace(
-        base.search, lbfgs_init_val=1.0) != base.search
+    assert bench.apply_settings(base, "init-val-1e3").search == dataclasses.replace(
+        base.search, lbfgs_init_val=1e3) != base.search
     assert bench.apply_settings(base, "no-fallback").search == dataclasses.replace(
         base.search, fallback_below=0.0) != base.search
-    assert bench.apply_settings(base, "previous").search == dataclasses.replace(
-        base.search, fallback_below=0.0, lbfgs_init_val=1.0)
     before = bench.apply_settings(base, "before")
     s = before.search
     assert (s.lbfgs_initialization, s.stall_iterations, s.stall_relative, s.lbfgs_init_val,

@@ -138,11 +138,13 @@ class SearchOptions:
         IPOPT's ``limited_memory_init_val``: the multiple ``sigma`` of the identity that
         stands for the Hessian in a solve's first iteration, before any update, so that
         the first trial step is ``-gradient / sigma`` (on IPOPT's scaled problem).
-        IPOPT's default 1 made that step 25 long on the cart-pole, where the accepted
-        steps are 1e-3 to 2e-2: the line search halved it 11 times, 12-17 of a search's
-        evaluations before its first accepted point. A too-short first step costs one
-        iteration (the next scaling comes from the step's gradient change); a too-long
-        one costs a halving per factor of 2. Default 1e3 (``docs/pilco_engine.md``).
+        Default 1 (IPOPT's). On the cart-pole that first step was 25 long where the
+        accepted steps are 1e-3 to 2e-2, and the line search halved it 11 times (12-17
+        of a search's evaluations); 1e3 cuts that to 3-8 and a run's evaluations per
+        iteration to 1.3-1.5, but with ``"scalar2"`` the short steps can stay short:
+        on a linear-policy task the search then crept (steps of 0.01 for 40
+        iterations, return 7.9 where 1 reaches 11.9 in 20) and 3 of 100 seeds failed
+        to learn, against 0 (``docs/pilco_engine.md``). So it stays 1.
     fallback_below : float
         A second solve from the warm start with ``fallback_initialization``'s L-BFGS
         scaling when the search's best predicted return is below this fraction of the
@@ -160,11 +162,9 @@ class SearchOptions:
         repeat the first.
     fallback_init_val : float
         ``lbfgs_init_val`` of that second solve; default 1 (IPOPT's): a first step as long
-        as the gradient. Where the predicted return is flat (a policy whose predicted
-        states are all far from the target, return ~0) the gradient is tiny and the short
-        first step of ``lbfgs_init_val = 1e3`` leaves the solve there: on the cart-pole
-        x2 check a PILCO run stayed at a predicted return of 0.0 through all eight
-        searches with 1e3 in both solves.
+        as the gradient (with ``lbfgs_init_val = 1e3`` in both solves a cart-pole PILCO
+        run stayed at a predicted return of 0.0 through all eight searches: on a flat
+        return the short first step does not leave).
     watchdog : bool
         Keep IPOPT's watchdog line-search procedure (``watchdog_shortened_iter_trigger``
         10). Off by default: on the cart-pole it made the iterates jump away from the best
@@ -226,7 +226,7 @@ class SearchOptions:
     random_start_margin: float = 0.0
     min_improvement: float = 0.0
     lbfgs_initialization: str = "scalar2"
-    lbfgs_init_val: float = 1e3
+    lbfgs_init_val: float = 1.0
     fallback_below: float = 0.25
     fallback_initialization: str = "scalar1"
     fallback_init_val: float = 1.0

@@ -13,8 +13,7 @@ sweep's value and gradient against CasADi's AD within that multiple of the AD Fu
 own floor (its inputs moved by an ulp). IPOPT's runs are deterministic on one machine and
 build, so the improvement margins below are properties of this fixed problem, with a wide
 margin (20 iterations reach ~2.1; the test asks for 1.0). Those margins were measured
-with IPOPT's first-step scaling of 1 and no fallback solve (:data:`FIXED`); the
-library's defaults for both are tested on their own below.
+without the fallback solve (:data:`FIXED`), which is tested on its own below.
 """
 
 from __future__ import annotations
@@ -46,9 +45,8 @@ from tk_casadi.search import PolicySearch, SearchOptions, SearchResult
 
 HORIZON = 5
 MAX_ITER = 20
-#: the settings under which this problem's margins were measured (with the default
-#: lbfgs_init_val of 1e3, 20 iterations reach 1.07, which is below the fallback's 1.25)
-FIXED = {"lbfgs_init_val": 1.0, "fallback_below": 0.0}
+#: the settings under which this problem's margins were measured
+FIXED = {"fallback_below": 0.0}
 
 
 def options(**kwargs) -> SearchOptions:
