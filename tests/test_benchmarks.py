@@ -131,3 +131,14 @@ def test_bench_run_settings_revert_exactly_their_levers():
         "scalar1", 0, 0.0, 1.0, 0.0, 300, 300)
     assert dataclasses.replace(before, search=base.search, max_full_points=base.max_full_points,
                                n_inducing=base.n_inducing) == base
+
+
+def test_bench_small_task_quick(tmp_path):
+    """The small-task benchmark runs its seeds under each setting and prints one row each."""
+    proc = _run(["-m", "benchmarks.bench_small_task", "--quick", "--settings", "default",
+                 "no-fallback"], tmp_path, 300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    assert "| settings | seeds | failed |" in out
+    assert "| default | 3 | " in out and "| no-fallback | 3 | " in out
+    assert list(tmp_path.iterdir()) == [], "the benchmark left files in its working directory"
