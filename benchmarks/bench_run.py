@@ -72,10 +72,10 @@ import numpy as np  # noqa: E402
 
 import models  # noqa: E402
 import tk_casadi.learner as learner_module  # noqa: E402
+import tk_casadi.search as search_module  # noqa: E402
 import tk_casadi.transfer.prototypes as prototypes_module  # noqa: E402
 import tk_casadi.transfer.runner as runner_module  # noqa: E402
 from tk_casadi.learner import EpisodeRecord, Learner, LearnerOptions, LearningLog  # noqa: E402
-import tk_casadi.search as search_module  # noqa: E402
 from tk_casadi.search import PolicySearch  # noqa: E402
 from tk_casadi.study.catalog import get_study  # noqa: E402
 from tk_casadi.transfer.artifact import (  # noqa: E402
