@@ -63,7 +63,7 @@ def problem():
 @pytest.fixture(scope="module")
 def search(problem):
     data, policy, spec, _ = problem
-    return PolicySearch(data, policy, spec, options(max_iter=MAX_ITER, **FIXED))
+    return PolicySearch(data, policy, spec, options(max_iter=MAX_ITER))
 
 
 def solve_quietly(search: PolicySearch, theta0, m0=M0, s0=S0, rng=None) -> SearchResult:
